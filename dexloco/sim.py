@@ -219,6 +219,33 @@ class BatchedSim:
         self.ctrl[world_ids] = 0.0
         wp.to_torch(self.data.qacc_warmstart)[world_ids] = 0.0
 
+    def reset_masked(self, mask: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor) -> None:
+        """Like :meth:`reset_worlds` for the worlds where ``mask`` is True, with no host sync.
+
+        ``qpos``/``qvel`` hold a state for every world; only the masked rows are used.
+        """
+        m = mask.to(self.device)[:, None]
+        self.qpos[:] = torch.where(m, qpos.to(self.qpos.dtype), self.qpos)
+        self.qvel[:] = torch.where(m, qvel.to(self.qvel.dtype), self.qvel)
+        self.qacc[:] = torch.where(m, torch.zeros_like(self.qacc), self.qacc)
+        warm = wp.to_torch(self.data.qacc_warmstart)
+        warm[:] = torch.where(m, torch.zeros_like(warm), warm)
+        self.ctrl[:] = torch.where(m, torch.zeros_like(self.ctrl), self.ctrl)
+        self.overflow[:] = torch.where(mask.to(self.device), torch.zeros_like(self.overflow), self.overflow)
+
+    def per_world_gravity(self) -> torch.Tensor:
+        """Give every world its own gravity vector and return a writable (N, 3) view of them.
+
+        Must be called before the first :meth:`step` on CUDA: the captured graph holds the array.
+        """
+        if self._graph is not None:
+            raise RuntimeError("per_world_gravity() after the CUDA graph was captured")
+        current = self.model.opt.gravity.numpy()
+        if current.shape[0] != self.num_worlds:
+            with wp.ScopedDevice(self.wp_device):
+                self.model.opt.gravity = wp.array(np.tile(current[:1], (self.num_worlds, 1)), dtype=wp.vec3)
+        return wp.to_torch(self.model.opt.gravity)
+
     # ------------------------------------------------------------------ health
     def nan_worlds(self) -> torch.Tensor:
         """Boolean (N,) of worlds whose state holds NaN or Inf (on the device; no sync)."""

@@ -1,0 +1,56 @@
+"""The paper's three approaches as registered tasks."""
+
+from __future__ import annotations
+
+from cfg.base import ConfinedEnvCfg, RewardTermCfg, TrainCfg, default_penalties
+from dexloco.registry import register
+from envs.confined import ConfinedEnv
+
+
+def _goal_terms() -> dict[str, RewardTermCfg]:
+    return {
+        "goal": RewardTermCfg("goal_reached", 1.0, scale_by_dt=False),  # +1 per goal reached (an event)
+        "stalling": RewardTermCfg("stalling", -1.0, {"min_speed": 0.1}),
+        "exploration": RewardTermCfg("exploration", 1.0),
+        **default_penalties(),
+    }
+
+
+def e2e_env_cfg() -> ConfinedEnvCfg:
+    """End-to-end dexterity: the global goal as command, sparse goal reward and goal curriculum."""
+    cfg = ConfinedEnvCfg(rewards=_goal_terms())
+    cfg.commands.mode = "global"
+    cfg.curriculum.enabled = True
+    return cfg
+
+
+def hier_env_cfg() -> ConfinedEnvCfg:
+    """Hierarchical dexterity: the planner's local goal as command, the same reward terms."""
+    cfg = ConfinedEnvCfg(rewards=_goal_terms())
+    cfg.commands.mode = "local"
+    return cfg
+
+
+def param_env_cfg() -> ConfinedEnvCfg:
+    """Parameterised motor skills: track (v_x, v_y, ω_z, h, roll, pitch) derived from the planner."""
+    cfg = ConfinedEnvCfg(rewards={
+        "track_lin_vel": RewardTermCfg("track_lin_vel", 1.0, {"sigma": 0.25}),
+        "track_yaw_rate": RewardTermCfg("track_yaw_rate", 0.5, {"sigma": 0.25}),
+        "pose_height": RewardTermCfg("pose_height", -30.0),
+        "pose_roll": RewardTermCfg("pose_roll", -1.0),
+        "pose_pitch": RewardTermCfg("pose_pitch", -1.0),
+        **default_penalties(),
+    })
+    cfg.commands.mode = "skills"
+    return cfg
+
+
+def _train_cfg(name: str, iterations: int):
+    def make() -> TrainCfg:
+        return TrainCfg(experiment_name=name, max_iterations=iterations)
+    return make
+
+
+register("confined_e2e", ConfinedEnv, e2e_env_cfg, _train_cfg("confined_e2e", 6000))
+register("confined_hier", ConfinedEnv, hier_env_cfg, _train_cfg("confined_hier", 1500))
+register("confined_param", ConfinedEnv, param_env_cfg, _train_cfg("confined_param", 1500))

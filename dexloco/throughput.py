@@ -1,0 +1,146 @@
+"""Throughput benchmark: simulation alone, the env step, and the whole PPO training loop.
+
+    python -m dexloco.throughput --task confined_hier --num-envs 1024 4096 8192 --out results/throughput.json
+
+For each size it builds the task on hard terrain, then times (1) the decimated physics step
+alone (CUDA graph on GPU), (2) ``env.step`` with random actions (physics, contacts,
+observations, rewards, planner, resets), (3) rsl-rl's ``OnPolicyRunner.learn`` (rollout + PPO
+update), and the planner's share of the env step. Timings synchronise the device only around
+each timed block. Prints a table and writes JSON rows with the device name and versions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return platform.processor() or platform.machine() or "cpu"
+
+
+def versions() -> dict[str, str]:
+    import mujoco
+    import mujoco_warp
+    import warp
+
+    from importlib import metadata
+
+    out = {"python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__,
+           "mujoco_warp": getattr(mujoco_warp, "__version__", "?"), "warp": warp.__version__}
+    try:
+        out["rsl_rl"] = metadata.version("rsl-rl-lib")
+    except metadata.PackageNotFoundError:
+        out["rsl_rl"] = "?"
+    return out
+
+
+def _timed(fn, steps: int, device: torch.device) -> float:
+    _sync(device)
+    start = time.perf_counter()
+    for _ in range(steps):
+        fn()
+    _sync(device)
+    return time.perf_counter() - start
+
+
+def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: int, train_iterations: int,
+            level: str = "hard") -> dict:
+    from rsl_rl.runners import OnPolicyRunner
+
+    from dexloco import registry
+
+    env = registry.make_env(task, num_envs, device, overrides={"terrain.levels": json.dumps({level: 1.0})})
+    base = env.unwrapped
+    dev = base.device
+    sim = base.sim
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(dev)
+    sim.step()  # capture the graph outside the timing
+    sim_time = _timed(sim.step, sim_steps, dev)
+    env.step(torch.zeros(num_envs, 12, device=dev))  # warm-up
+    actions = 0.3 * torch.randn(num_envs, 12, device=dev)
+    env_time = _timed(lambda: env.step(actions), env_steps, dev)
+    planner = base.command_manager
+    planner_time = 0.0
+    if planner.uses_planner:
+        ids = planner._slices[0]
+        planner_time = _timed(lambda: planner._replan(base, ids), env_steps, dev)
+    train_cfg = registry.make_train_cfg(task)
+    with tempfile.TemporaryDirectory() as log_dir:
+        runner = OnPolicyRunner(env, train_cfg, log_dir=None, device=str(dev))
+        runner.learn(1)  # warm-up: allocations, first update
+        _sync(dev)
+        start = time.perf_counter()
+        runner.learn(train_iterations)
+        _sync(dev)
+        train_time = time.perf_counter() - start
+    train_steps = train_iterations * train_cfg["num_steps_per_env"] * num_envs
+    row = {
+        "task": task, "level": level, "device": device_name(dev), "backend": "warp", "num_envs": num_envs,
+        "sim_steps_per_s": round(sim_steps * num_envs / sim_time, 1),
+        "physics_steps_per_s": round(sim_steps * num_envs * sim.decimation / sim_time, 1),
+        "env_steps_per_s": round(env_steps * num_envs / env_time, 1),
+        "train_steps_per_s": round(train_steps / train_time, 1),
+        "planner_share_of_env_step": round(planner_time / env_time, 4),
+        "gpu_mem_gb": round(torch.cuda.max_memory_allocated(dev) / 2**30, 3) if dev.type == "cuda" else None,
+        "solver_iterations": int(sim.mj_model.opt.iterations), "decimation": sim.decimation,
+        "versions": versions(),
+    }
+    sim.raise_on_overflow()
+    return row
+
+
+def markdown(rows: list[dict]) -> str:
+    head = "| device | envs | sim env-steps/s | env steps/s | train steps/s | planner share | GPU mem (GB) |\n"
+    head += "| --- | --- | --- | --- | --- | --- | --- |\n"
+    for r in rows:
+        head += (f"| {r['device']} | {r['num_envs']} | {r['sim_steps_per_s']:,.0f} | {r['env_steps_per_s']:,.0f} | "
+                 f"{r['train_steps_per_s']:,.0f} | {100 * r['planner_share_of_env_step']:.1f} % | "
+                 f"{r['gpu_mem_gb'] if r['gpu_mem_gb'] is not None else '-'} |\n")
+    return head
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m dexloco.throughput", description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="confined_hier")
+    parser.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096, 8192])
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--sim-steps", type=int, default=200)
+    parser.add_argument("--env-steps", type=int, default=100)
+    parser.add_argument("--train-iterations", type=int, default=3)
+    parser.add_argument("--out", help="write the rows as JSON here (and a .md beside it)")
+    args = parser.parse_args(argv)
+    if min(args.num_envs) < 1 or min(args.sim_steps, args.env_steps, args.train_iterations) < 1:
+        parser.error("sizes and step counts must be positive")
+    rows = []
+    for k, n in enumerate(args.num_envs):
+        print(f"[{k + 1}/{len(args.num_envs)}] {n} envs on {args.device} ...", file=sys.stderr, flush=True)
+        rows.append(measure(args.task, n, args.device, args.sim_steps, args.env_steps, args.train_iterations))
+    table = markdown(rows)
+    print(table)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rows, indent=2) + "\n")
+        out.with_suffix(".md").write_text(table)
+        print(f"wrote {out} and {out.with_suffix('.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""What each task tells the robot: global goal, the planner's local goal, or skill commands.
+
+Replanning runs on a fixed stagger: at policy step t the planner serves environments
+``t mod P, t mod P + P, …`` (P = replan period in steps), so every environment replans every P
+steps, the planner's cost per step is constant and no host synchronisation is needed. Until an
+environment's first replan after a reset its local goal is the pose straight ahead.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from dexloco.rotations import rotate_xy, wrap_angle
+from planners.reactive import ReactivePlanner
+
+MODES = {"global": 2, "local": 2, "skills": 6}
+
+
+class Commands:
+    def __init__(self, cfg, planner_cfg, env, planner: ReactivePlanner) -> None:
+        if cfg.mode not in MODES:
+            raise ValueError(f"commands.mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
+        self.cfg = cfg
+        self.planner = planner
+        n, dev = env.num_envs, env.device
+        self.num_commands = MODES[cfg.mode]
+        self.period = max(1, int(round(planner_cfg.replan_period_s / env.dt)))
+        self.reach_distance = planner_cfg.reach_distance
+        self.goal_xy = torch.tensor(env.terrain.goal_xy, device=dev).repeat(n, 1)
+        self.local_pose = torch.zeros(n, 6, device=dev)  # world (x, y, h, roll, pitch, yaw)
+        self.plan_valid = torch.ones(n, dtype=torch.bool, device=dev)
+        self.local_rewarded = torch.zeros(n, dtype=torch.bool, device=dev)
+        self._tick = 0
+        self._slices = [torch.arange(n, device=dev)[k::self.period] for k in range(self.period)]
+        self._ahead = torch.tensor([planner.cfg.x[0] if planner.cfg.x else 0.5, 0.0], device=dev)
+        self._default_h = float(sorted(planner.cfg.heights)[len(planner.cfg.heights) // 2])
+
+    @property
+    def uses_planner(self) -> bool:
+        return self.cfg.mode != "global"
+
+    def reset(self, env, mask: torch.Tensor) -> None:
+        """Local goal straight ahead of the fresh pose; the staggered replan refines it."""
+        ahead = rotate_xy(self._ahead.expand(env.num_envs, 1, 2), env.trunk_yaw)[:, 0] + env.trunk_pos[:, :2]
+        pose = torch.cat([ahead, torch.full_like(ahead[:, :1], self._default_h), torch.zeros_like(ahead),
+                          env.trunk_yaw[:, None]], dim=1)
+        self.local_pose = torch.where(mask[:, None], pose, self.local_pose)
+        self.local_rewarded &= ~mask
+        self.plan_valid |= mask
+
+    def replan_all(self, env) -> None:
+        ids = torch.arange(env.num_envs, device=env.device)
+        self._replan(env, ids)
+
+    def _replan(self, env, ids: torch.Tensor) -> None:
+        pose, valid = self.planner.plan(env.terrain_ids[ids], env.trunk_pos[ids, :2], env.trunk_yaw[ids],
+                                        self.goal_xy[ids])
+        self.local_pose[ids] = pose
+        self.plan_valid[ids] = valid
+        self.local_rewarded[ids] = False
+
+    def step(self, env) -> None:
+        if self.uses_planner:
+            ids = self._slices[self._tick % self.period]
+            if len(ids):
+                self._replan(env, ids)
+            self._tick += 1
+
+    def global_distance(self, env) -> torch.Tensor:
+        return (self.goal_xy - env.trunk_pos[:, :2]).norm(dim=1)
+
+    def target_world_xy(self) -> torch.Tensor:
+        return self.goal_xy if self.cfg.mode == "global" else self.local_pose[:, :2]
+
+    def target_reached(self, env, success: torch.Tensor) -> torch.Tensor:
+        """Event flags: the global goal (terminal), or a local goal reached for the first time."""
+        if self.cfg.mode == "global":
+            return success
+        near = (self.local_pose[:, :2] - env.trunk_pos[:, :2]).norm(dim=1) < self.reach_distance
+        first = near & ~self.local_rewarded
+        self.local_rewarded |= near
+        return first | success
+
+    def body_xy(self, env, world_xy: torch.Tensor) -> torch.Tensor:
+        delta = world_xy - env.trunk_pos[:, :2]
+        return rotate_xy(delta[:, None], -env.trunk_yaw)[:, 0]
+
+    def compute(self, env) -> torch.Tensor:
+        """The command part of the observation, (N, num_commands)."""
+        target = self.body_xy(env, self.target_world_xy())
+        if self.cfg.mode != "skills":
+            return target
+        dist = target.norm(dim=1, keepdim=True)
+        # full speed towards the local goal, easing off inside the reach distance
+        speed = self.cfg.speed * (dist / self.reach_distance).clamp(max=1.0)
+        vxy = target / dist.clamp(min=1e-6) * speed
+        yaw_err = wrap_angle(self.local_pose[:, 5] - env.trunk_yaw)
+        wz = self.cfg.yaw_rate * (yaw_err / self.cfg.yaw_band).clamp(-1.0, 1.0)
+        return torch.cat([vxy, wz[:, None], self.local_pose[:, 2:5]], dim=1)
+

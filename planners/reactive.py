@@ -1,0 +1,132 @@
+"""The reactive sampling-based pose planner of the hierarchical approach, batched in torch.
+
+A fixed set of candidate torso poses (x, y, h, roll, pitch, yaw) is laid out in the robot's
+yaw-aligned frame (x, y, yaw relative to the robot; h, roll, pitch absolute). A candidate is
+*valid* when the torso box at that pose clears the terrain: at every sample point of its
+footprint the floor lies below the box's bottom face and the ceiling above its top face. Among
+valid candidates the planner picks the one whose position is closest to the global goal plus a
+rotation penalty ``rotation_penalty · (|roll| + |pitch| + |yaw|)``.
+
+Fallback when no candidate is valid: the candidate of least penetration (summed worst floor and
+ceiling intrusion), ties broken by the same score, so the robot still heads for the freest pose.
+
+The sample points of every candidate are fixed in the local frame, so the terrain is read once
+per replan on a local grid (``grid_resolution``) and each sample point looks up its nearest grid
+cell through an index computed at construction.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+
+from dexloco.rotations import euler_matrix, rotate_xy, wrap_angle
+from envs.terrain import Terrain
+
+POSE_FIELDS = ("x", "y", "h", "roll", "pitch", "yaw")
+
+
+def candidate_grid(cfg) -> torch.Tensor:
+    """All combinations of the config's candidate values, (C, 6) in POSE_FIELDS order (radians)."""
+    deg = math.pi / 180.0
+    rows = itertools.product(cfg.x, cfg.y, cfg.heights, [r * deg for r in cfg.roll_deg],
+                             [p * deg for p in cfg.pitch_deg], [y * deg for y in cfg.yaw_deg])
+    return torch.tensor(list(rows), dtype=torch.float32)
+
+
+class ReactivePlanner:
+    """Chooses, per environment, the valid candidate pose closest to the goal.
+
+    Args:
+        cfg: a :class:`cfg.base.PlannerCfg`.
+        terrain: the environments' terrain (heights are read from it analytically).
+        device: where the planning runs.
+        candidates: optional (C, 6) override of the candidate grid.
+    """
+
+    def __init__(self, cfg, terrain: Terrain, device: torch.device | str,
+                 candidates: torch.Tensor | None = None) -> None:
+        self.cfg = cfg
+        self.terrain = terrain
+        self.device = torch.device(device)
+        cand = candidate_grid(cfg) if candidates is None else torch.as_tensor(candidates, dtype=torch.float32)
+        if cand.ndim != 2 or cand.shape[1] != 6 or len(cand) == 0:
+            raise ValueError(f"candidates must be (C, 6) of {POSE_FIELDS}, got {tuple(cand.shape)}")
+        self.candidates = cand.to(self.device)
+        length, width, height = cfg.torso_size
+        nx, ny = cfg.footprint_samples
+        if nx < 2 or ny < 2:
+            raise ValueError("footprint_samples must be at least (2, 2): the corners are always checked")
+        sx = torch.linspace(-length / 2, length / 2, nx)
+        sy = torch.linspace(-width / 2, width / 2, ny)
+        gx, gy = torch.meshgrid(sx, sy, indexing="ij")
+        face = torch.stack([gx.flatten(), gy.flatten()], -1)  # (S, 2)
+        bottom = torch.cat([face, torch.full((len(face), 1), -height / 2)], -1)
+        top = torch.cat([face, torch.full((len(face), 1), height / 2)], -1)
+        c = cand.cpu()
+        rot = euler_matrix(c[:, 3], c[:, 4], c[:, 5])  # (C, 3, 3)
+        centre = torch.stack([c[:, 0], c[:, 1], c[:, 2]], -1)[:, None]
+        bottom_pts = torch.einsum("cij,sj->csi", rot, bottom) + centre  # (C, S, 3), local frame
+        top_pts = torch.einsum("cij,sj->csi", rot, top) + centre
+        self._bottom_z = bottom_pts[..., 2].to(self.device)
+        self._top_z = top_pts[..., 2].to(self.device)
+        pts_xy = torch.cat([bottom_pts[..., :2], top_pts[..., :2]], 1)  # (C, 2S, 2)
+        res = cfg.grid_resolution
+        lo = pts_xy.reshape(-1, 2).min(0).values - res
+        hi = pts_xy.reshape(-1, 2).max(0).values + res
+        nxg, nyg = int(math.ceil((hi[0] - lo[0]) / res)) + 1, int(math.ceil((hi[1] - lo[1]) / res)) + 1
+        ax = lo[0] + res * torch.arange(nxg)
+        ay = lo[1] + res * torch.arange(nyg)
+        grid = torch.stack(torch.meshgrid(ax, ay, indexing="ij"), -1).reshape(-1, 2)
+        self.grid_local = grid.to(self.device)  # (G, 2)
+        ix = ((pts_xy[..., 0] - lo[0]) / res).round().long().clamp(0, nxg - 1)
+        iy = ((pts_xy[..., 1] - lo[1]) / res).round().long().clamp(0, nyg - 1)
+        flat = ix * nyg + iy
+        s = bottom.shape[0]
+        self._bottom_idx = flat[:, :s].to(self.device)
+        self._top_idx = flat[:, s:].to(self.device)
+        self._rotation_cost = cfg.rotation_penalty * cand[:, 3:].abs().sum(-1).to(self.device)
+
+    @property
+    def num_candidates(self) -> int:
+        return len(self.candidates)
+
+    def validity(self, env_ids: torch.Tensor, trunk_xy: torch.Tensor, trunk_yaw: torch.Tensor) -> torch.Tensor:
+        """Penetration (m) of every candidate, (K, C); 0 means the pose is valid."""
+        grid = rotate_xy(self.grid_local.expand(len(env_ids), -1, -1), trunk_yaw) + trunk_xy[:, None]
+        floor = self.terrain.floor_height(env_ids, grid)  # (K, G)
+        ceiling = self.terrain.ceiling_height(env_ids, grid)
+        floor_at = floor[:, self._bottom_idx]  # (K, C, S)
+        ceiling_at = ceiling[:, self._top_idx]
+        into_floor = (floor_at - self._bottom_z).clamp(min=0).amax(-1)
+        into_ceiling = (self._top_z - ceiling_at).clamp(min=0).amax(-1)
+        return into_floor + into_ceiling
+
+    def plan(self, env_ids: torch.Tensor, trunk_xy: torch.Tensor, trunk_yaw: torch.Tensor,
+             goal_xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Best pose per environment.
+
+        Args:
+            env_ids: (K,) terrain indices; trunk_xy (K, 2), trunk_yaw (K,): the robot now;
+            goal_xy: (K, 2) the global goal, world frame.
+
+        Returns:
+            pose (K, 6): world-frame (x, y, h, roll, pitch, yaw) of the chosen candidate;
+            valid (K,): whether it was a valid one (False: the documented fallback).
+        """
+        penetration = self.validity(env_ids, trunk_xy, trunk_yaw)
+        cand_xy = rotate_xy(self.candidates[None, :, :2].expand(len(env_ids), -1, -1), trunk_yaw) + trunk_xy[:, None]
+        score = (cand_xy - goal_xy[:, None]).norm(dim=-1) + self._rotation_cost  # (K, C)
+        valid = penetration <= 0.0
+        any_valid = valid.any(dim=1)
+        # one argmin for both cases: valid poses rank by score; without any, least penetration wins
+        key = torch.where(any_valid[:, None], torch.where(valid, score, torch.full_like(score, float("inf"))),
+                          penetration * 1e3 + score)
+        best = key.argmin(dim=1)
+        chosen = self.candidates[best]
+        rows = torch.arange(len(env_ids), device=self.device)
+        pose = torch.stack([cand_xy[rows, best, 0], cand_xy[rows, best, 1], chosen[:, 2], chosen[:, 3], chosen[:, 4],
+                            wrap_angle(trunk_yaw + chosen[:, 5])], -1)
+        return pose, any_valid

@@ -1,0 +1,262 @@
+"""The confined env, its three tasks, managers, registry and configs (issue: env and tasks)."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import pytest
+import torch
+from rsl_rl.runners import OnPolicyRunner
+
+from cfg.base import ConfinedEnvCfg, PlannerCfg, RewardTermCfg
+from dexloco import registry, robot
+from dexloco.config import ConfigError, apply_overrides, from_dict, to_dict
+from dexloco.managers import DomainRandomization, GoalCurriculum
+from envs import terrain as T
+from envs.observations import scan_points
+from planners.reactive import ReactivePlanner, candidate_grid
+from rewards import terms
+from tests.conftest import one_pyramid_terrain
+
+TASKS = ("confined_e2e", "confined_hier", "confined_param")
+COMMAND_DIMS = {"confined_e2e": 2, "confined_hier": 2, "confined_param": 6}
+
+
+@pytest.fixture(scope="module")
+def hier_env():
+    return registry.make_env("confined_hier", 8, "cpu")
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_runner_learns_two_iterations(task, tmp_path):
+    env = registry.make_env(task, 8, "cpu")
+    obs = env.get_observations()
+    assert obs["policy"].shape == (8, 3 + 12 + 12 + 220 + COMMAND_DIMS[task])
+    assert obs["critic"].shape[1] > obs["policy"].shape[1]
+    train_cfg = registry.make_train_cfg(task, num_steps_per_env=8)
+    runner = OnPolicyRunner(env, train_cfg, log_dir=str(tmp_path), device="cpu")
+    runner.learn(2)
+    assert runner.current_learning_iteration == 1
+    for p in runner.alg.actor.parameters():
+        assert torch.isfinite(p).all()
+    obs = env.get_observations()
+    assert torch.isfinite(obs["policy"]).all() and torch.isfinite(obs["critic"]).all()
+
+
+def test_scandots_match_terrain_heights():
+    terrain = one_pyramid_terrain([(0, [-1.2, 0.1, 0.0, 0.4, 0.3, 0.25]), (0, [-1.0, -0.2, 0.5, 0.3, 0.4, -0.2])], 1)
+    env = registry.make_env("confined_hier", 1, "cpu", terrain=terrain,
+                            **{"observations.noise": False, "domain_rand.enabled": False})
+    base = env.unwrapped
+    obs = env.get_observations()["policy"][0]
+    pts = scan_points(base.cfg.observations)
+    yaw = base.trunk_yaw[0]
+    c, s = torch.cos(yaw), torch.sin(yaw)
+    world = torch.stack([c * pts[:, 0] - s * pts[:, 1], s * pts[:, 0] + c * pts[:, 1]], 1) + base.trunk_pos[0, :2]
+    floor = terrain.floor_height(torch.tensor([0]), world[None])[0]
+    ceiling = terrain.ceiling_height(torch.tensor([0]), world[None])[0]
+    z = base.trunk_pos[0, 2]
+    assert floor.max() > 0.15 and ceiling.min() < 0.4, "the scandots see both pyramids"
+    assert torch.allclose(obs[27:137] + z, floor, atol=1e-5)
+    assert torch.allclose(obs[137:247] + z, ceiling, atol=1e-5)
+    assert torch.allclose(obs[:3], base.projected_gravity[0])
+
+
+def test_same_seed_same_rollout():
+    def rollout():
+        env = registry.make_env("confined_hier", 4, "cpu", seed=3)
+        gen = torch.Generator().manual_seed(0)
+        out = []
+        for _ in range(50):
+            obs, rew, done, _ = env.step(0.5 * torch.randn(4, 12, generator=gen))
+            out.append(torch.cat([obs["policy"], rew[:, None]], 1))
+        return torch.stack(out)
+    assert torch.equal(rollout(), rollout())
+
+
+def test_nan_world_is_reset_and_counted(hier_env):
+    base = hier_env.unwrapped
+    base.sim.qvel[2, 7] = float("nan")
+    _, rew, done, extras = hier_env.step(torch.zeros(8, 12))
+    assert done[2] and torch.isfinite(rew).all()
+    assert extras["log"]["Episode/nan_resets"] >= 1
+    assert torch.isfinite(base.sim.qpos).all() and torch.isfinite(base.sim.qvel).all()
+    assert base.episode_length_buf[2] == 0
+
+
+def test_time_out_is_not_a_failure(hier_env):
+    base = hier_env.unwrapped
+    base.episode_length_buf[:] = base.max_episode_length - 1
+    _, _, done, extras = hier_env.step(torch.zeros(8, 12))
+    assert done.all() and extras["time_outs"].all()
+    assert base.max_episode_length == 1000  # 20 s at 50 Hz
+
+
+def test_success_terminates(hier_env):
+    base = hier_env.unwrapped
+    q = base.sim.qpos.clone()
+    q[0, 0:2] = torch.tensor(base.terrain.goal_xy)
+    base.sim.qpos[:] = q
+    _, rew, done, extras = hier_env.step(torch.zeros(8, 12))
+    assert done[0] and not extras["time_outs"][0]
+    assert rew[0] > 0.5, "the goal reward is paid"
+
+
+def test_domain_randomisation_writes_per_world_fields(hier_env):
+    base = hier_env.unwrapped
+    assert isinstance(hier_env, DomainRandomization)
+    mass = base.sim.model_field("body_mass")[:, base.sim.mj_model.body("trunk").id]
+    assert mass.unique().numel() == 8
+    assert ((mass - 5.204 >= -1.0 - 1e-5) & (mass - 5.204 <= 3.0 + 1e-5)).all()
+    friction = base.sim.model_field("geom_friction")[:, 0, 0]
+    assert ((friction >= 0.1) & (friction <= 3.0)).all() and friction.unique().numel() == 8
+    kp = base.sim.model_field("actuator_gainprm")[:, :, 0]
+    assert ((kp >= 18.0 - 1e-4) & (kp <= 22.0 + 1e-4)).all(), "motor strength 0.9-1.1 scales Kp 20"
+    g = base.sim.per_world_gravity()
+    assert g.shape == (8, 3) and ((g.norm(dim=1) > 9.2) & (g.norm(dim=1) < 10.4)).all()
+    assert (base.joint_offset.abs() <= 0.02 + 1e-6).all() and base.joint_offset.abs().sum() > 0
+
+
+def test_goal_curriculum_rule():
+    env = registry.make_env("confined_e2e", 4, "cpu", **{"domain_rand.enabled": False})
+    assert isinstance(env, GoalCurriculum)
+    assert torch.allclose(env.distance, torch.full((4,), 0.6))
+    goal_x = env.unwrapped.command_manager.goal_xy[:, 0]
+    assert torch.allclose(goal_x, torch.full((4,), -1.75 + 0.6))
+    finished = torch.tensor([True, True, True, False])
+    # four episodes of envs 0-2 (env 3 never finishes): 4/4, 2/4 (50 % > 40 %) and 1/4 successes
+    per_env = [[True, True, True, True], [True, False, True, False], [False, False, True, False]]
+    for episode in range(4):
+        env.update(finished, torch.tensor([per_env[e][episode] for e in range(3)] + [False]))
+    assert env.distance.tolist() == pytest.approx([0.8, 0.8, 0.6, 0.6])
+    assert env.episodes.tolist() == [0, 0, 4, 0], "promotion restarts the statistics"
+
+
+def test_planner_open_tunnel_goes_straight():
+    terrain = one_pyramid_terrain([(0, [1.5, 0.8, 0.0, 0.2, 0.2, 0.2])], 1)
+    planner = ReactivePlanner(PlannerCfg(), terrain, "cpu")
+    assert planner.num_candidates == 1575
+    pose, valid = planner.plan(torch.tensor([0]), torch.tensor([[-1.0, 0.0]]), torch.tensor([0.0]),
+                               torch.tensor([[1.75, 0.0]]))
+    assert valid.all()
+    assert pose[0, :2].tolist() == pytest.approx([-0.5, 0.0], abs=1e-5)
+    assert pose[0, 3:].abs().max() < 1e-6, "no needless tilt or turn"
+
+
+def test_planner_avoids_floor_block():
+    # a tall floor pyramid right where the straight-ahead pose would stand
+    terrain = one_pyramid_terrain([(0, [-0.5, 0.0, 0.0, 0.4, 0.25, 0.35])], 1)
+    planner = ReactivePlanner(PlannerCfg(), terrain, "cpu")
+    pose, valid = planner.plan(torch.tensor([0]), torch.tensor([[-1.0, 0.0]]), torch.tensor([0.0]),
+                               torch.tensor([[1.75, 0.0]]))
+    assert valid.all()
+    lateral = abs(pose[0, 1].item()) > 0.1
+    tilted = pose[0, 3:5].abs().max() > 0.1
+    assert lateral or tilted
+    pen = planner.validity(torch.tensor([0]), torch.tensor([[-1.0, 0.0]]), torch.tensor([0.0]))
+    straight = ((planner.candidates[:, 1] == 0) & (planner.candidates[:, 3:].abs().sum(1) == 0)).nonzero()[:, 0]
+    assert (pen[0, straight] > 0).all(), "every untilted straight-ahead pose collides"
+
+
+def test_planner_lowers_under_low_ceiling():
+    # a wide ceiling pyramid whose tip hangs to 0.31 m over the straight-ahead pose
+    terrain = one_pyramid_terrain([(0, [-0.5, 0.0, 0.5, 1.6, 2.0, -0.19])], 1)
+    planner = ReactivePlanner(PlannerCfg(y=(0.0,), yaw_deg=(0.0,), roll_deg=(0.0,), pitch_deg=(0.0,)), terrain, "cpu")
+    pose, valid = planner.plan(torch.tensor([0]), torch.tensor([[-1.0, 0.0]]), torch.tensor([0.0]),
+                               torch.tensor([[1.75, 0.0]]))
+    assert valid.all()
+    assert pose[0, 2] < 0.27, f"height {pose[0, 2]:.3f} should be one of the low poses"
+    open_terrain = one_pyramid_terrain([(0, [1.5, 0.8, 0.0, 0.2, 0.2, 0.2])], 1)
+    planner2 = ReactivePlanner(planner.cfg, open_terrain, "cpu")
+    pen = planner2.validity(torch.tensor([0]), torch.tensor([[-1.0, 0.0]]), torch.tensor([0.0]))
+    assert (pen == 0).all()
+
+
+def test_candidate_grid_is_the_authors():
+    c = candidate_grid(PlannerCfg())
+    assert c.shape == (1575, 6)
+    assert sorted({round(v, 4) for v in c[:, 1].tolist()}) == [-0.45, -0.3, -0.15, 0.0, 0.15, 0.3, 0.45]
+    assert sorted({round(v, 4) for v in c[:, 2].tolist()}) == [0.23, 0.25, 0.27, 0.29, 0.31]
+    assert c[:, 5].abs().max() == pytest.approx(math.radians(45))
+
+
+def _fake_env(**kw):
+    n = 2
+    base = dict(num_envs=n, device=torch.device("cpu"), base_lin_vel=torch.tensor([[0.3, 0.4, 0.0], [0.05, 0.0, 0.0]]),
+                base_ang_vel=torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -0.5]]),
+                target_body_xy=torch.tensor([[1.0, 0.0], [0.0, 2.0]]), target_reached=torch.tensor([True, False]),
+                joint_acc=torch.full((n, 12), 2.0), torques=torch.full((n, 12), 3.0),
+                contacts=torch.zeros(n, 17, dtype=torch.bool), actions=torch.ones(n, 12), last_actions=torch.zeros(n, 12),
+                commands=torch.tensor([[0.5, 0.0, 1.0, 0.27, 0.1, -0.1], [0.0, 0.5, 0.0, 0.25, 0.0, 0.0]]),
+                trunk_height=torch.tensor([0.30, 0.25]), trunk_roll=torch.tensor([0.0, 0.2]),
+                trunk_pitch=torch.tensor([0.0, 0.0]), joint_pos=torch.zeros(n, 12),
+                soft_joint_limits=torch.stack([torch.full((n, 12), -1.0), torch.full((n, 12), 1.0)], -1))
+    base.update(kw)
+    return SimpleNamespace(**base)
+
+
+def test_reward_terms_by_hand():
+    env = _fake_env()
+    env.contacts[0, [0, 5, 9, 13]] = True  # trunk, a thigh, a calf, a foot (feet do not count)
+    env.joint_pos[1, 0] = 1.3
+    approx = pytest.approx
+    assert terms.goal_reached(env).tolist() == [1.0, 0.0]
+    assert terms.stalling(env, min_speed=0.1).tolist() == [0.0, 1.0]
+    assert terms.exploration(env).tolist() == approx([0.6, 0.0])
+    assert terms.joint_acc(env).tolist() == approx([48.0, 48.0])
+    assert terms.torque(env).tolist() == approx([108.0, 108.0])
+    assert terms.collision(env).tolist() == [3.0, 0.0]
+    assert terms.action_rate(env).tolist() == approx([12.0, 12.0])
+    assert terms.joint_limit(env).tolist() == approx([0.0, 0.3])
+    assert terms.track_lin_vel(env, sigma=0.25).tolist() == approx([math.exp(-(0.04 + 0.16) / 0.25),
+                                                                      math.exp(-(0.0025 + 0.25) / 0.25)])
+    assert terms.track_yaw_rate(env, sigma=0.25).tolist() == approx([1.0, math.exp(-0.25 / 0.25)])
+    assert terms.pose_height(env).tolist() == approx([0.0009, 0.0])
+    assert terms.pose_roll(env).tolist() == approx([0.01, 0.04])
+    assert terms.pose_pitch(env).tolist() == approx([0.01, 0.0])
+
+
+def test_reward_config_is_checked_at_build_time():
+    from rewards.manager import RewardManager
+    with pytest.raises(ValueError, match="unknown term 'colision'"):
+        RewardManager({"c": RewardTermCfg("colision", -1.0)}, 2, 0.02, torch.device("cpu"))
+    with pytest.raises(ValueError, match="no parameter 'speed'"):
+        RewardManager({"s": RewardTermCfg("stalling", -1.0, {"speed": 0.1})}, 2, 0.02, torch.device("cpu"))
+    m = RewardManager({"s": RewardTermCfg("stalling", -1.0), "g": RewardTermCfg("goal_reached", 2.0, scale_by_dt=False)},
+                      2, 0.02, torch.device("cpu"))
+    assert m.compute(_fake_env()).tolist() == pytest.approx([2.0, -0.02])
+
+
+def test_config_overrides_are_strict():
+    cfg = ConfinedEnvCfg()
+    out = apply_overrides(cfg, {"sim.nconmax": "96", "rewards.collision.weight": "-2", "observations.noise": "false",
+                                "terrain.levels": '{"hard": 1}', "planner.y": "0,0.2,-0.2"})
+    assert out.sim.nconmax == 96 and out.rewards["collision"].weight == -2.0 and out.observations.noise is False
+    assert out.terrain.levels == {"hard": 1.0} and out.planner.y == (0.0, 0.2, -0.2)
+    assert cfg.sim.nconmax == 64, "the original is untouched"
+    with pytest.raises(ConfigError, match=r"unknown config key 'sim.nconmx'.*sim.nconmax"):
+        apply_overrides(cfg, {"sim.nconmx": 3})
+    with pytest.raises(ConfigError, match="'sim.nconmax'.*not a valid int"):
+        apply_overrides(cfg, {"sim.nconmax": "lots"})
+    with pytest.raises(ConfigError, match="rewards.colision"):
+        apply_overrides(cfg, {"rewards.colision.weight": 1})
+    back = from_dict(ConfinedEnvCfg, to_dict(out))
+    assert back == out
+
+
+def test_registry():
+    assert set(TASKS) <= set(registry.task_names())
+    with pytest.raises(KeyError, match="known tasks: confined_e2e, confined_hier, confined_param"):
+        registry.get("confined_hierr")
+    train = registry.make_train_cfg("confined_hier")
+    assert train["algorithm"]["learning_rate"] == 1e-3 and train["num_steps_per_env"] == 24
+    assert train["obs_groups"] == {"actor": ["policy"], "critic": ["critic"]}
+    assert registry.make_env_cfg("confined_e2e").curriculum.enabled
+    assert registry.make_env_cfg("confined_param").commands.mode == "skills"
+
+
+def test_level_mix_follows_weights():
+    from envs.confined import level_counts
+    assert level_counts({"easy": 1000, "medium": 1500, "hard": 1500}, 4000) == {"easy": 1000, "medium": 1500, "hard": 1500}
+    assert sum(level_counts({"easy": 1, "medium": 1.5, "hard": 1.5}, 8).values()) == 8
