@@ -109,6 +109,7 @@ class ConfinedEnv(VecEnv):
         self.last_actions = torch.zeros(n, 12, device=dev)
         self._last_joint_vel = torch.zeros(n, 12, device=dev)
         self.success = torch.zeros(n, dtype=torch.bool, device=dev)
+        self._episode_return = torch.zeros(n, device=dev)
         self.target_reached = torch.zeros(n, dtype=torch.bool, device=dev)
         self.episode_stats = EpisodeStats(dev)
         self.nan_resets = torch.zeros((), dtype=torch.long, device=dev)
@@ -158,6 +159,7 @@ class ConfinedEnv(VecEnv):
         rewards = self.reward_manager.compute(self)
         rewards = torch.where(nan | ~torch.isfinite(rewards), torch.zeros_like(rewards), rewards)
         dones = terminated | time_out
+        self._episode_return += rewards
 
         log = self._episode_log(dones, fell, nan)
         extras = {"time_outs": time_out, "log": log}
@@ -229,6 +231,8 @@ class ConfinedEnv(VecEnv):
         stats = self.episode_stats
         for name, sums in self.reward_manager.pop_episode_sums(done).items():
             stats.update(f"Episode_Reward/{name}", sums, done)
+        stats.update("Episode/return", self._episode_return, done)
+        self._episode_return.masked_fill_(done, 0.0)
         stats.update("Episode/success_rate", self.success.float(), done)
         stats.update("Episode/fall_rate", fell.float(), done)
         stats.update("Episode/length_s", self.episode_length_buf.float() * self.dt, done)

@@ -1,0 +1,181 @@
+"""What train.py, play.py and benchmark.py share: argument parsing, checkpoints, runs, errors.
+
+Arguments are ``key=value`` words. Each script names the keys it owns; any other key is a
+config override, applied strictly (``dexloco.config``): env keys as they are
+(``rewards.collision.weight=-2``), train keys under ``train.`` (``train.algorithm.learning_rate=3e-4``).
+Bad input ends the script with one line ``error: …`` on stderr and exit status 2, before
+anything is written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from dexloco import registry
+from dexloco.config import ConfigError, apply_overrides, from_dict, to_dict
+
+CHECKPOINT_FORMAT = "dexloco-checkpoint-1"
+
+
+class UsageError(Exception):
+    """Bad input from the command line: reported in one line, exit status 2."""
+
+
+def run_main(main) -> None:
+    """Run ``main(argv)``; turn the expected failures into one line and a non-zero exit."""
+    try:
+        sys.exit(main(sys.argv[1:]))
+    except (UsageError, ConfigError, registry.UnknownTaskError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        sys.exit(130)
+
+
+def parse_kv(argv: list[str]) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for word in argv:
+        key, sep, value = word.partition("=")
+        if not sep or not key:
+            raise UsageError(f"arguments are key=value words; got {word!r}")
+        if key in out and key != "checkpoint":
+            raise UsageError(f"argument {key!r} given twice")
+        out[key] = value
+    return out
+
+
+def split_overrides(args: dict[str, str], owned: set[str]) -> tuple[dict[str, str], dict[str, str], dict[str, str]]:
+    """(script's own keys, env overrides, train overrides)."""
+    own = {k: v for k, v in args.items() if k in owned}
+    env = {k: v for k, v in args.items() if k not in owned and not k.startswith("train.")}
+    train = {k[len("train."):]: v for k, v in args.items() if k.startswith("train.")}
+    return own, env, train
+
+
+def pick_device(requested: str | None) -> str:
+    if requested:
+        dev = requested
+        if dev.startswith("cuda") and not torch.cuda.is_available():
+            raise UsageError(f"device={dev} asked for, but no CUDA device is available")
+        if not (dev == "cpu" or dev.startswith("cuda")):
+            raise UsageError(f"device must be cpu, cuda or cuda:N; got {dev!r}")
+        return dev
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def parse_int(name: str, value: str, minimum: int | None = None) -> int:
+    try:
+        out = int(value)
+    except ValueError:
+        raise UsageError(f"{name} must be an integer, got {value!r}") from None
+    if minimum is not None and out < minimum:
+        raise UsageError(f"{name} must be >= {minimum}, got {out}")
+    return out
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write a file so that readers see the old one or the whole new one, never a torn one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
+
+
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+@dataclass
+class RunConfig:
+    """Everything needed to rebuild a run's env and policy: written beside every checkpoint."""
+
+    task: str
+    env: Any  # ConfinedEnvCfg
+    train: Any  # TrainCfg
+    world_size: int = 1
+    command: str = ""
+
+    def to_json(self) -> dict:
+        return {"format": CHECKPOINT_FORMAT, "task": self.task, "world_size": self.world_size,
+                "command": self.command, "env": to_dict(self.env), "train": to_dict(self.train)}
+
+    @staticmethod
+    def from_json(data: dict, source: str) -> RunConfig:
+        if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
+            raise UsageError(f"{source} holds no dexloco run config")
+        spec = registry.get(data["task"])
+        env = from_dict(type(spec.env_cfg()), data["env"])
+        train = from_dict(type(spec.train_cfg()), data["train"])
+        return RunConfig(data["task"], env, train, int(data.get("world_size", 1)), data.get("command", ""))
+
+
+def load_checkpoint(path: str) -> tuple[dict, RunConfig]:
+    """Load a checkpoint and the run config stored in it; clear errors for missing or bad files."""
+    p = Path(path)
+    if not path:
+        raise UsageError("checkpoint=PATH is required")
+    if not p.is_file():
+        raise UsageError(f"checkpoint not found: {p}")
+    try:
+        data = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as exc:  # a torn or foreign file: pickle, zip and torch errors alike
+        raise UsageError(f"checkpoint {p} cannot be read ({type(exc).__name__}): not a complete torch file") from None
+    if not isinstance(data, dict) or "actor_state_dict" not in data:
+        raise UsageError(f"checkpoint {p} holds no rsl-rl policy")
+    infos = data.get("infos") or {}
+    run = infos.get("run_config")
+    if run is None:
+        side = p.parent / "config.json"
+        if not side.is_file():
+            raise UsageError(f"checkpoint {p} carries no run config and there is no {side}")
+        run = json.loads(side.read_text())
+    return data, RunConfig.from_json(run, str(p))
+
+
+def eval_env_cfg(env_cfg: Any, overrides: dict[str, Any]) -> Any:
+    """The trained env, made deterministic for evaluation: no observation noise, no randomisation,
+    no goal curriculum (the final goal), plus the caller's overrides."""
+    fixed = {"observations.noise": False, "domain_rand.enabled": False, "curriculum.enabled": False}
+    return apply_overrides(env_cfg, {**fixed, **overrides})
+
+
+def make_policy(env, run: RunConfig, checkpoint: dict, device: str):
+    """The checkpoint's actor as a callable obs → actions (inference mode)."""
+    from rsl_rl.runners import OnPolicyRunner
+
+    runner = OnPolicyRunner(env, run.train.to_rsl_rl(), log_dir=None, device=device)
+    try:
+        runner.alg.load(checkpoint, None, True)
+    except (RuntimeError, KeyError) as exc:
+        raise UsageError(f"checkpoint does not fit the {run.task} policy: {str(exc).splitlines()[0]}") from None
+    return runner.get_inference_policy(device), runner

@@ -1,0 +1,141 @@
+"""Train a dexloco task with rsl-rl's PPO.
+
+    python train.py task=confined_hier [num_envs=4096] [max_iterations=1500] [seed=0] [device=cuda]
+                    [run_name=NAME] [resume=PATH] [log_root=logs] [section.field=value ...]
+                    [train.section.field=value ...]
+
+Writes logs/<task>/<timestamp>[_<run_name>]/: config.json (the resolved env and train configs),
+tensorboard events, progress.csv (one row per iteration) and model_<it>.pt checkpoints, each
+written atomically and carrying its run config. One progress line per iteration with an ETA.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+from rsl_rl.runners import OnPolicyRunner
+
+from dexloco import registry
+from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_json, load_checkpoint, parse_int,
+                         parse_kv, pick_device, run_main, split_overrides)
+from dexloco.config import apply_overrides
+
+OWNED = {"task", "num_envs", "max_iterations", "seed", "device", "run_name", "resume", "log_root"}
+
+
+class CheckpointingRunner(OnPolicyRunner):
+    """OnPolicyRunner whose checkpoints are written atomically and carry the run config."""
+
+    def __init__(self, env, train_cfg: dict, log_dir: str | None, device: str, run: RunConfig) -> None:
+        super().__init__(env, train_cfg, log_dir=log_dir, device=device)
+        self.run_config = run
+
+    def save(self, path: str, infos: dict | None = None) -> None:
+        saved = self.alg.save()
+        saved["iter"] = self.current_learning_iteration
+        saved["infos"] = {"run_config": self.run_config.to_json(), **(infos or {})}
+        atomic_torch_save(saved, Path(path))
+
+
+class Progress:
+    """One line per iteration, and the same figures as a CSV row."""
+
+    def __init__(self, env, steps_per_iteration: int, first_it: int, total_it: int, csv_path: Path | None) -> None:
+        self.env = env.unwrapped
+        self.steps_per_iteration = steps_per_iteration
+        self.first_it, self.total_it = first_it, total_it
+        self.start = time.perf_counter()
+        self.csv_path = csv_path
+        self.env_steps = 0
+        if csv_path is not None and not csv_path.exists():
+            csv_path.write_text("iteration,env_steps,wall_s,steps_per_s,mean_return,success_rate,"
+                                "success_easy,success_medium,success_hard\n")
+
+    def __call__(self, runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
+        done_its = it - self.first_it + 1
+        elapsed = time.perf_counter() - self.start
+        self.env_steps = (it + 1) * self.steps_per_iteration
+        rate = done_its * self.steps_per_iteration / max(elapsed, 1e-9)
+        eta = elapsed / done_its * (self.total_it - it - 1)
+        stats = {k: float(v) for k, v in self.env.episode_stats.values.items()}
+        ret, success = stats.get("Episode/return", 0.0), stats.get("Episode/success_rate", 0.0)
+        levels = [stats.get(f"Episode/success_rate_{lv}", 0.0) for lv in ("easy", "medium", "hard")]
+        print(f"[train] it {it + 1}/{self.total_it}  env_steps {self.env_steps:,}  {rate:,.0f} steps/s  "
+              f"return {ret:.3f}  success {100 * success:.1f}%  ETA {_hms(eta)}", flush=True)
+        if runner.logger.writer is not None:
+            runner.logger.writer.add_scalar("Perf/env_steps_per_s", rate, it)
+        if self.csv_path is not None:
+            with self.csv_path.open("a") as f:
+                f.write(f"{it},{self.env_steps},{elapsed:.2f},{rate:.1f},{ret:.5f},{success:.5f},"
+                        + ",".join(f"{v:.5f}" for v in levels) + "\n")
+
+
+def _hms(seconds: float) -> str:
+    seconds = int(seconds)
+    return f"{seconds // 3600:d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
+
+
+def main(argv: list[str]) -> int:
+    args = parse_kv(argv)
+    own, env_over, train_over = split_overrides(args, OWNED)
+    if "task" not in own:
+        raise UsageError(f"task=NAME is required; known tasks: {', '.join(registry.task_names())}")
+    task = own["task"]
+    spec = registry.get(task)
+    device = pick_device(own.get("device"))
+    checkpoint = None
+    if own.get("resume"):
+        checkpoint, previous = load_checkpoint(own["resume"])
+        if previous.task != task:
+            raise UsageError(f"resume: {own['resume']} was trained on {previous.task!r}, not {task!r}")
+        env_cfg, train_cfg = previous.env, previous.train
+    else:
+        env_cfg, train_cfg = spec.env_cfg(), spec.train_cfg()
+    if "num_envs" in own:
+        env_over["num_envs"] = str(parse_int("num_envs", own["num_envs"], 1))
+    if "seed" in own:
+        seed = parse_int("seed", own["seed"])
+        env_over["seed"] = train_over["seed"] = str(seed)
+    if "max_iterations" in own:
+        train_over["max_iterations"] = str(parse_int("max_iterations", own["max_iterations"], 1))
+    if "run_name" in own:
+        train_over["run_name"] = own["run_name"]
+    env_cfg = apply_overrides(env_cfg, env_over)
+    train_cfg = apply_overrides(train_cfg, {"experiment_name": task, **train_over})
+    command = "python train.py " + " ".join(shlex.quote(a) for a in argv)
+    run = RunConfig(task, env_cfg, train_cfg, world_size=1, command=command)
+
+    env = registry.make_env(task, cfg=env_cfg, device=device)  # fails before anything is written
+    stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    name = stamp + (f"_{train_cfg.run_name}" if train_cfg.run_name else "")
+    run_dir = Path(own.get("log_root", "logs")) / task / name
+    suffix = 1
+    while run_dir.exists():
+        run_dir = run_dir.with_name(f"{name}-{suffix}")
+        suffix += 1
+    run_dir.mkdir(parents=True)
+    atomic_write_json(run_dir / "config.json", run.to_json())
+    runner = CheckpointingRunner(env, train_cfg.to_rsl_rl(), str(run_dir), device, run)
+    start_it = 0
+    if checkpoint is not None:
+        runner.alg.load(checkpoint, None, True)
+        runner.current_learning_iteration = checkpoint.get("iter") or 0
+        start_it = runner.current_learning_iteration + 1
+        print(f"[train] resumed from {own['resume']} at iteration {start_it}")
+    steps_per_it = train_cfg.num_steps_per_env * env_cfg.num_envs
+    progress = Progress(env, steps_per_it, start_it, start_it + train_cfg.max_iterations, run_dir / "progress.csv")
+    runner.iteration_callbacks.append(progress)
+    print(f"[train] task {task}: {env_cfg.num_envs} envs on {device}, {train_cfg.max_iterations} iterations "
+          f"of {steps_per_it:,} env steps; writing {run_dir}", flush=True)
+    runner.learn(train_cfg.max_iterations)
+    env.unwrapped.sim.raise_on_overflow()
+    print(f"[train] done: {progress.env_steps:,} env steps; checkpoints in {run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    run_main(main)
