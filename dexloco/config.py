@@ -114,8 +114,17 @@ def coerce(value: Any, tp: Any, key: str) -> Any:
             if isinstance(value, dict):
                 return from_dict(tp, value, key + ".")
             raise ValueError
+        if origin in (typing.Union, types.UnionType):
+            for option in typing.get_args(tp):
+                try:
+                    return coerce(value, option, key)
+                except ConfigError:
+                    continue
+            raise ValueError
         if tp is Any:
             return value
+    except ConfigError:
+        raise
     except (ValueError, TypeError, json.JSONDecodeError):
         pass
     else:
@@ -125,15 +134,6 @@ def coerce(value: Any, tp: Any, key: str) -> Any:
 
 def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
-
-
-def _parse_scalar_any(value: Any) -> Any:
-    if not isinstance(value, str):
-        return value
-    try:
-        return json.loads(value)
-    except json.JSONDecodeError:
-        return value
 
 
 def apply_overrides(cfg: T, overrides: dict[str, Any]) -> T:

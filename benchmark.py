@@ -1,0 +1,197 @@
+"""The paper's evaluation: success rate, collisions and time to goal on unseen terrains.
+
+    python benchmark.py checkpoint=PATH [checkpoint=PATH2 ...] [envs_per_level=100] [trials=10]
+                        [seed=0] [terrain=FILE.npz] [device=cuda] [batch=3000] [out=PATH.json]
+
+Protocol (as the paper): 100 easy, 100 medium and 100 hard terrains drawn from evaluation seeds
+(disjoint from every training seed), 10 trials each = 3000 trials, one episode per trial, no
+observation noise, no domain randomisation, the final goal (no curriculum). ``terrain=FILE``
+evaluates on your own terrains instead: a ``.npz`` with ``pyramids`` (E, 24, 6) float of
+(x, y, z, l, w, h) per slot, ``mask`` (E, 24) bool and ``level`` (E,) names (see
+``envs.terrain.Terrain.save``); every terrain runs ``trials`` times and results are grouped by
+level name. Writes JSON and Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and
+a bar chart PNG beside them; with several checkpoints the tables stand side by side. The env
+steps a run needed to converge are read from the progress.csv beside each checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cfg.base import EVAL_SEED_OFFSET
+from dexloco import registry, robot
+from dexloco.cli import (UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
+                         make_policy, parse_int, parse_kv, pick_device, run_main, split_overrides)
+from dexloco.metrics import PAPER, convergence_steps, read_progress
+from dexloco.throughput import device_name
+from envs import terrain as T
+
+OWNED = {"checkpoint", "envs_per_level", "trials", "seed", "terrain", "device", "batch", "out"}
+_COLLISION_COLUMNS = [robot.CONTACT_PARTS.index(p) for p in robot.COLLISION_PARTS]
+
+
+def evaluation_terrain(envs_per_level: int, seed: int, file: str | None) -> T.Terrain:
+    if file:
+        try:
+            return T.Terrain.load(file)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    return T.generate({level: envs_per_level for level in T.LEVELS}, seed=EVAL_SEED_OFFSET + seed)
+
+
+def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int, device: str, seed: int,
+               env_over: dict) -> dict[str, np.ndarray]:
+    """One episode per (terrain, trial); returns per-trial arrays in terrain-major order."""
+    ids = torch.arange(terrain.num_envs).repeat_interleave(trials)
+    cases = terrain.subset(ids)
+    cfg = eval_env_cfg(run.env, {"num_envs": cases.num_envs, "seed": seed, **env_over})
+    env = registry.make_env(task, cfg=cfg, device=device, terrain=cases)
+    policy, _ = make_policy(env, run, checkpoint, device)
+    base = env.unwrapped
+    n, dev = base.num_envs, base.device
+    finished = torch.zeros(n, dtype=torch.bool, device=dev)
+    success = torch.zeros(n, dtype=torch.bool, device=dev)
+    collisions = torch.zeros(n, device=dev)
+    duration = torch.zeros(n, device=dev)
+    obs = env.get_observations()
+    with torch.inference_mode():
+        for t in range(base.max_episode_length + 1):
+            active = ~finished
+            obs, _, dones, _ = env.step(policy(obs))
+            collisions += active * base.contacts[:, _COLLISION_COLUMNS].sum(1)
+            newly = dones & active
+            success |= newly & base.success
+            duration = torch.where(newly, torch.full_like(duration, (t + 1) * base.dt), duration)
+            finished |= dones
+            if t % 50 == 49 and bool(finished.all()):
+                break
+    base.sim.raise_on_overflow()
+    return {"success": success.cpu().numpy(), "collisions": collisions.cpu().numpy(),
+            "time_s": duration.cpu().numpy(), "level": np.array(cases.level)}
+
+
+def summarise(trials: dict[str, np.ndarray]) -> dict:
+    out = {}
+    for level in dict.fromkeys(trials["level"].tolist()):
+        sel = trials["level"] == level
+        ok = sel & trials["success"]
+        out[level] = {"success_rate": float(trials["success"][sel].mean()), "trials": int(sel.sum()),
+                      "successes": int(ok.sum()),
+                      "mean_collisions": float(trials["collisions"][ok].mean()) if ok.any() else None,
+                      "mean_time_s": float(trials["time_s"][ok].mean()) if ok.any() else None}
+    return out
+
+
+def markdown(results: list[dict]) -> str:
+    levels = list(dict.fromkeys(k for r in results for k in r["levels"]))
+    lines = ["| approach | checkpoint | " + " | ".join(f"{lv} success" for lv in levels) + " | "
+             + " | ".join(f"{lv} collisions" for lv in levels) + " | convergence steps |",
+             "| --- | --- | " + " | ".join("---" for _ in levels * 2) + " | --- |"]
+
+    def fmt(v, pct=False):
+        return "–" if v is None else (f"{100 * v:.1f} %" if pct else f"{v:.1f}")
+
+    for r in results:
+        lv = r["levels"]
+        conv = r.get("convergence_steps")
+        lines.append(f"| {r['task']} (ours) | {Path(r['checkpoint']).name} | "
+                     + " | ".join(fmt(lv.get(k, {}).get("success_rate"), True) for k in levels) + " | "
+                     + " | ".join(fmt(lv.get(k, {}).get("mean_collisions")) for k in levels)
+                     + f" | {'–' if conv is None else f'{conv / 1e6:.1f} M'} |")
+        paper = PAPER.get(r["task"])
+        if paper:
+            coll = paper["collisions"] or {}
+            lines.append(f"| {r['task']} (paper) | – | " + " | ".join(
+                f"{paper['success'][k]:.1f} %" if k in paper["success"] else "–" for k in levels) + " | "
+                + " | ".join(f"{coll[k]:.1f}" if k in coll else "–" for k in levels)
+                + f" | {paper['convergence_steps'] / 1e6:.0f} M |")
+    return "\n".join(lines) + "\n"
+
+
+def bar_chart(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    levels = list(dict.fromkeys(k for r in results for k in r["levels"]))
+    series = []
+    for r in results:
+        series.append((f"{r['task']} (ours)", [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]))
+        if r["task"] in PAPER:
+            series.append((f"{r['task']} (paper)", [PAPER[r["task"]]["success"].get(k, 0) for k in levels]))
+    fig, ax = plt.subplots(figsize=(2 + 2 * len(levels), 4))
+    width = 0.8 / len(series)
+    for k, (name, values) in enumerate(series):
+        ax.bar(np.arange(len(levels)) + k * width, values, width, label=name, hatch="//" if "paper" in name else None)
+    ax.set_xticks(np.arange(len(levels)) + 0.4 - width / 2, levels)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str]) -> int:
+    checkpoints = [w.partition("=")[2] for w in argv if w.startswith("checkpoint=")]
+    args = parse_kv([w for w in argv if not w.startswith("checkpoint=")])
+    own, env_over, _ = split_overrides(args, OWNED)
+    if not checkpoints:
+        raise UsageError("checkpoint=PATH is required (repeat it to compare several)")
+    envs_per_level = parse_int("envs_per_level", own.get("envs_per_level", "100"), 1)
+    trials = parse_int("trials", own.get("trials", "10"), 1)
+    seed = parse_int("seed", own.get("seed", "0"), 0)
+    batch = parse_int("batch", own.get("batch", "3000"), 1)
+    device = pick_device(own.get("device"))
+    loaded = [(path, *load_checkpoint(path)) for path in checkpoints]  # every input checked before any work
+    terrain = evaluation_terrain(envs_per_level, seed, own.get("terrain"))
+    out = Path(own.get("out") or Path("logs") / "benchmark" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S") /
+               "benchmark.json")
+    if out.suffix != ".json":
+        raise UsageError(f"out must name a .json file, got {out}")
+    command = "python benchmark.py " + " ".join(shlex.quote(a) for a in argv)
+    per_chunk = max(1, batch // trials)
+    results = []
+    for k, (path, checkpoint, run) in enumerate(loaded):
+        start = time.perf_counter()
+        parts = []
+        for c0 in range(0, terrain.num_envs, per_chunk):
+            chunk = terrain.subset(range(c0, min(terrain.num_envs, c0 + per_chunk)))
+            parts.append(run_trials(run.task, run, checkpoint, chunk, trials, device, seed, env_over))
+            done = min(terrain.num_envs, c0 + per_chunk)
+            elapsed = time.perf_counter() - start
+            eta = elapsed / done * (terrain.num_envs - done) + elapsed * (len(loaded) - k - 1) * terrain.num_envs / done
+            print(f"[benchmark] {Path(path).name}: {done}/{terrain.num_envs} terrains × {trials} trials, "
+                  f"ETA {eta:.0f} s", file=sys.stderr, flush=True)
+        merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+        progress = read_progress(Path(path).parent / "progress.csv")
+        results.append({
+            "task": run.task, "checkpoint": str(path), "device": device_name(torch.device(device)),
+            "command": command, "envs_per_level": envs_per_level if not own.get("terrain") else None,
+            "trials_per_terrain": trials, "seed": seed, "terrain": own.get("terrain") or f"eval seed {EVAL_SEED_OFFSET + seed}",
+            "levels": summarise(merged),
+            "convergence_steps": convergence_steps(*progress) if progress else None,
+            "trained_env_steps": float(progress[0][-1]) if progress else None,
+            "wall_s": round(time.perf_counter() - start, 1),
+        })
+    table = markdown(results)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out, results[0] if len(results) == 1 else {"command": command, "results": results})
+    atomic_write_bytes(out.with_suffix(".md"), table.encode())
+    bar_chart(results, out.with_suffix(".png"))
+    print(table)
+    print(f"wrote {out}, {out.with_suffix('.md')} and {out.with_suffix('.png')}")
+    return 0
+
+
+if __name__ == "__main__":
+    run_main(main)

@@ -1,0 +1,56 @@
+"""Evaluation metrics and the paper's reference numbers.
+
+Success: the trunk comes within ``termination.goal_distance`` (d_g) of the global goal before
+the time limit. Collision count of a trial: the sum over its policy steps of the number of
+non-foot bodies (trunk, hips, thighs, calves) touching the terrain; reported as the mean over
+successful trials. Convergence: see :func:`convergence_steps`.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+# Xu, Raj, Xiao & Stone (2024): success rate (%) and mean collisions over successful trials.
+PAPER = {
+    "confined_e2e": {"success": {"easy": 29.4, "medium": 7.0, "hard": 5.1},
+                     "collisions": {"easy": 7.9, "medium": 16.2, "hard": 29.8}, "convergence_steps": 600e6},
+    "confined_hier": {"success": {"easy": 96.8, "medium": 51.5, "hard": 39.4},
+                      "collisions": {"easy": 3.8, "medium": 32.3, "hard": 43.6}, "convergence_steps": 40e6},
+    "confined_param": {"success": {"easy": 65.7, "medium": 4.0, "hard": 2.4},
+                       "collisions": None, "convergence_steps": 80e6},
+}
+
+
+def convergence_steps(env_steps: np.ndarray, success: np.ndarray, window: int = 20,
+                      fraction: float = 0.95) -> float | None:
+    """Env steps until the success rate stops rising.
+
+    The per-iteration success rate is smoothed with a trailing running mean over ``window``
+    iterations; training has converged at the first iteration whose smoothed rate reaches
+    ``fraction`` of the best smoothed rate of the whole run. None if the run never succeeded.
+    """
+    env_steps = np.asarray(env_steps, dtype=float)
+    success = np.asarray(success, dtype=float)
+    if len(success) == 0:
+        return None
+    kernel = np.ones(min(window, len(success)))
+    smooth = np.convolve(success, kernel, mode="full")[: len(success)] / np.minimum(
+        np.arange(1, len(success) + 1), len(kernel))
+    best = smooth.max()
+    if best <= 0:
+        return None
+    return float(env_steps[int(np.argmax(smooth >= fraction * best))])
+
+
+def read_progress(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+    """(env_steps, success_rate) columns of a train.py progress.csv, or None if absent/empty."""
+    if not path.is_file():
+        return None
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return None
+    return (np.array([float(r["env_steps"]) for r in rows]), np.array([float(r["success_rate"]) for r in rows]))

@@ -1,0 +1,155 @@
+"""train.py, play.py and benchmark.py as a user runs them (issue: the three commands)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dexloco.metrics import convergence_steps
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["num_envs=8", "train.num_steps_per_env=8"]
+
+
+def run(script: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def tree(path: Path) -> set[str]:
+    return {str(p.relative_to(path)) for p in path.rglob("*")} if path.exists() else set()
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    logs = tmp_path_factory.mktemp("logs")
+    res = run("train.py", "task=confined_hier", "max_iterations=2", f"log_root={logs}", *SMALL)
+    assert res.returncode == 0, res.stderr[-2000:]
+    run_dir = next((logs / "confined_hier").iterdir())
+    return logs, run_dir, res.stdout
+
+
+def test_train_writes_config_checkpoints_progress(trained):
+    logs, run_dir, stdout = trained
+    cfg = json.loads((run_dir / "config.json").read_text())
+    assert cfg["task"] == "confined_hier" and cfg["env"]["num_envs"] == 8 and cfg["world_size"] == 1
+    assert (run_dir / "model_1.pt").is_file()
+    assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
+    rows = (run_dir / "progress.csv").read_text().strip().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("iteration,env_steps")
+    assert "[train] it 2/2" in stdout and "ETA" in stdout and "steps/s" in stdout
+    ckpt = torch.load(run_dir / "model_1.pt", weights_only=False)
+    assert ckpt["infos"]["run_config"]["task"] == "confined_hier"
+    assert not list(run_dir.glob(".*.tmp")), "no temporary files left behind"
+
+
+def test_resume_continues(trained, tmp_path):
+    _, run_dir, _ = trained
+    res = run("train.py", "task=confined_hier", f"resume={run_dir / 'model_1.pt'}", "max_iterations=1",
+              f"log_root={tmp_path}")
+    assert res.returncode == 0, res.stderr[-2000:]
+    new_dir = next((tmp_path / "confined_hier").iterdir())
+    assert (new_dir / "model_2.pt").is_file(), sorted(p.name for p in new_dir.iterdir())
+    assert "resumed from" in res.stdout
+    assert json.loads((new_dir / "config.json").read_text())["env"]["num_envs"] == 8, "the saved config is reused"
+
+
+def test_play_writes_figure_and_trajectory(trained, tmp_path):
+    _, run_dir, _ = trained
+    out = tmp_path / "play"
+    res = run("play.py", f"checkpoint={run_dir / 'model_1.pt'}", "steps=30", f"out={out}", "level=medium")
+    assert res.returncode == 0, res.stderr[-2000:]
+    traj = np.load(out / "trajectory.npz")
+    assert traj["qpos"].shape[1] == 19 and len(traj["qpos"]) >= 1
+    assert (out / "path.png").stat().st_size > 10_000
+    if "video skipped" in res.stdout:
+        assert not (out / "rollout.gif").exists()
+    else:
+        assert (out / "rollout.gif").stat().st_size > 1_000
+    again = run("play.py", f"checkpoint={run_dir / 'model_1.pt'}", "steps=5", f"out={out}", "video=false")
+    assert again.returncode == 0 and (tmp_path / "play-1" / "trajectory.npz").is_file(), "earlier output kept"
+
+
+def test_export_onnx_matches_checkpoint(trained, tmp_path):
+    onnx = pytest.importorskip("onnx")
+    from onnx.reference import ReferenceEvaluator
+
+    _, run_dir, _ = trained
+    out = tmp_path / "export"
+    res = run("play.py", f"checkpoint={run_dir / 'model_1.pt'}", "export=onnx", f"out={out}")
+    assert res.returncode == 0, res.stderr[-2000:]
+    layout = json.loads((out / "policy.json").read_text())
+    assert layout["observation_dim"] == 249 and layout["groups"][3]["size"] == 110
+    model = onnx.load(str(out / "policy.onnx"))
+    obs = torch.randn(4, layout["observation_dim"])
+
+    from dexloco import registry
+    from dexloco.cli import load_checkpoint, make_policy
+
+    ckpt, cfg = load_checkpoint(str(run_dir / "model_1.pt"))
+    env = registry.make_env("confined_hier", cfg=cfg.env, device="cpu")
+    policy, _ = make_policy(env, cfg, ckpt, "cpu")
+    from tensordict import TensorDict
+    expected = policy(TensorDict({"policy": obs, "critic": torch.zeros(4, 272)}, batch_size=[4])).detach().numpy()
+    feed = {model.graph.input[0].name: obs.numpy()}
+    got = ReferenceEvaluator(model).run(None, feed)[0]
+    assert np.allclose(got, expected, atol=1e-4)
+
+
+def test_benchmark_writes_three_levels(trained, tmp_path):
+    _, run_dir, _ = trained
+    out = tmp_path / "bench.json"
+    res = run("benchmark.py", f"checkpoint={run_dir / 'model_1.pt'}", "envs_per_level=2", "trials=1", f"out={out}",
+              "termination.episode_length_s=0.5")
+    assert res.returncode == 0, res.stderr[-2000:]
+    data = json.loads(out.read_text())
+    assert {"task", "checkpoint", "device", "command", "levels"} <= set(data)
+    assert set(data["levels"]) == {"easy", "medium", "hard"}
+    for level in data["levels"].values():
+        assert 0.0 <= level["success_rate"] <= 1.0 and level["trials"] == 2
+        assert "mean_collisions" in level and "mean_time_s" in level
+    assert out.with_suffix(".md").is_file() and out.with_suffix(".png").stat().st_size > 5_000
+
+
+@pytest.mark.parametrize("script,args,message", [
+    ("train.py", ["task=confined_nope"], "unknown task 'confined_nope'"),
+    ("train.py", ["task=confined_hier", "sim.nconmx=3"], "unknown config key 'sim.nconmx'"),
+    ("train.py", ["task=confined_hier", "sim.nconmax=many"], "not a valid int"),
+    ("train.py", ["task=confined_hier", "max_iterations=two"], "max_iterations must be an integer"),
+    ("train.py", ["task=confined_hier", "resume=/nonexistent/model.pt"], "checkpoint not found"),
+    ("play.py", ["checkpoint=/nonexistent/model.pt"], "checkpoint not found"),
+    ("benchmark.py", [], "checkpoint=PATH is required"),
+])
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, script, args, message):
+    before = tree(tmp_path)
+    res = run(script, *args, f"log_root={tmp_path}" if script == "train.py" else f"out={tmp_path / 'x.json'}")
+    assert res.returncode != 0
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], res.stderr[-1500:]
+    assert tree(tmp_path) == before
+
+
+def test_corrupt_and_foreign_checkpoints(trained, tmp_path):
+    _, run_dir, _ = trained
+    torn = tmp_path / "torn.pt"
+    torn.write_bytes((run_dir / "model_1.pt").read_bytes()[:5000])
+    res = run("play.py", f"checkpoint={torn}")
+    assert res.returncode != 0 and "cannot be read" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    logs = tmp_path / "logs"
+    res = run("train.py", "task=confined_e2e", f"resume={run_dir / 'model_1.pt'}", f"log_root={logs}")
+    assert res.returncode != 0 and "trained on 'confined_hier'" in res.stderr
+    assert not logs.exists()
+
+
+def test_convergence_rule():
+    steps = np.arange(1, 101) * 1000.0
+    success = np.concatenate([np.linspace(0, 0.9, 50), np.full(50, 0.9)])
+    at = convergence_steps(steps, success, window=5, fraction=0.95)
+    assert 45_000 <= at <= 55_000
+    assert convergence_steps(steps, np.zeros(100)) is None
