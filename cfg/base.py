@@ -17,7 +17,8 @@ class SimCfg:
     decimation: int = 4  # policy at 50 Hz over 200 Hz physics
     nconmax: int = 64  # contacts per world (a standing Go1 uses ~8)
     njmax: int = 256  # constraint rows per world
-    backend: str = "warp"
+    backend: str = "auto"  # warp (MuJoCo-Warp) | mujoco (MuJoCo C threads, CPU) | auto: warp on CUDA, else mujoco
+    threads: int = 0  # MuJoCo C backend: worker threads (0: one per core)
 
 
 @dataclass

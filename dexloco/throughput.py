@@ -98,7 +98,7 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         train_time = time.perf_counter() - start
     train_steps = train_iterations * train_cfg["num_steps_per_env"] * num_envs
     row = {
-        "task": task, "level": level, "device": device_name(dev), "backend": "warp", "num_envs": num_envs,
+        "task": task, "level": level, "device": device_name(dev), "backend": base.backend, "num_envs": num_envs,
         "sim_steps_per_s": round(sim_steps * num_envs / sim_time, 1),
         "physics_steps_per_s": round(sim_steps * num_envs * sim.decimation / sim_time, 1),
         "env_steps_per_s": round(env_steps * num_envs / env_time, 1),

@@ -27,6 +27,7 @@ from dexloco.sim import PoolSizes, torch_device
 from envs import terrain as T
 from envs.commands import Commands
 from envs.observations import ObservationBuilder, scan_points
+from dexloco.sim_mujoco import build_mujoco_sim
 from envs.tunnel import build_batched_sim
 from planners.reactive import ReactivePlanner
 from rewards.manager import RewardManager
@@ -45,6 +46,20 @@ def terrain_for(cfg) -> T.Terrain:
                              f"fewer than num_envs={cfg.num_envs}")
         return terrain.subset(range(cfg.num_envs))
     return T.generate(level_counts(tc.levels, cfg.num_envs), seed=tc.seed, wall_y=tc.wall_y, ceiling_z=tc.ceiling_z)
+
+
+BACKENDS = ("auto", "warp", "mujoco")
+
+
+def resolve_backend(name: str, device: torch.device) -> str:
+    """``auto`` is MuJoCo-Warp on CUDA and MuJoCo C threads on a machine without it."""
+    if name not in BACKENDS:
+        raise ValueError(f"sim.backend must be one of {', '.join(BACKENDS)}, got {name!r}")
+    if name == "auto":
+        return "warp" if device.type == "cuda" else "mujoco"
+    if name == "mujoco" and device.type != "cpu":
+        raise ValueError("sim.backend=mujoco steps on CPU threads: use device=cpu (or sim.backend=warp)")
+    return name
 
 
 def level_counts(weights: dict[str, float], total: int) -> dict[str, int]:
@@ -83,12 +98,15 @@ class ConfinedEnv(VecEnv):
         self.terrain = terrain_for(cfg) if terrain is None else terrain
         if self.terrain.num_envs < self.num_envs:
             raise ValueError(f"{self.terrain.num_envs} terrains for {self.num_envs} envs")
-        if cfg.sim.backend != "warp":
-            raise ValueError(f"sim.backend {cfg.sim.backend!r} is not available; this build has: warp")
         self.terrain_ids = torch.arange(self.num_envs, device=self.device)
-        self.sim, self.slots = build_batched_sim(
-            self.terrain, self.num_envs, str(self.device), extra_batched=RANDOMISABLE_FIELDS,
-            decimation=cfg.sim.decimation, pools=PoolSizes(cfg.sim.nconmax, cfg.sim.njmax))
+        self.backend = resolve_backend(cfg.sim.backend, self.device)
+        if self.backend == "warp":
+            self.sim, _ = build_batched_sim(
+                self.terrain, self.num_envs, str(self.device), extra_batched=RANDOMISABLE_FIELDS,
+                decimation=cfg.sim.decimation, pools=PoolSizes(cfg.sim.nconmax, cfg.sim.njmax))
+        else:
+            self.sim = build_mujoco_sim(self.terrain, self.num_envs, decimation=cfg.sim.decimation,
+                                        nthread=cfg.sim.threads or None)
         self.planner = ReactivePlanner(cfg.planner, self.terrain, self.device)
         self.command_manager = Commands(cfg.commands, cfg.planner, self, self.planner)
         self.observation_builder = ObservationBuilder(cfg.observations, self.command_manager.num_commands, self.device)
@@ -172,21 +190,21 @@ class ConfinedEnv(VecEnv):
 
     # ------------------------------------------------------------------ internals
     def _update_state(self) -> None:
-        sim = self.sim
-        self.trunk_pos = sim.trunk_pos
-        self.trunk_quat = sim.trunk_quat
+        sim, f32 = self.sim, torch.float32  # the MuJoCo C backend holds float64: one cast here
+        self.trunk_pos = sim.trunk_pos.to(f32)
+        self.trunk_quat = sim.trunk_quat.to(f32)
         self.trunk_height = self.trunk_pos[:, 2]
-        self.base_lin_vel = quat_rotate_inverse(self.trunk_quat, sim.trunk_lin_vel)
-        self.base_ang_vel = sim.trunk_ang_vel
+        self.base_lin_vel = quat_rotate_inverse(self.trunk_quat, sim.trunk_lin_vel.to(f32))
+        self.base_ang_vel = sim.trunk_ang_vel.to(f32)
         gravity = torch.tensor([0.0, 0.0, -1.0], device=self.device).expand(self.num_envs, 3)
         self.projected_gravity = quat_rotate_inverse(self.trunk_quat, gravity)
         self.trunk_roll, self.trunk_pitch, self.trunk_yaw = euler_from_quat(self.trunk_quat)
-        self.joint_pos = sim.joint_pos
+        self.joint_pos = sim.joint_pos.to(f32)
         self.joint_pos_measured = self.joint_pos + self.joint_offset
-        self.joint_vel = sim.joint_vel
+        self.joint_vel = sim.joint_vel.to(f32)
         self.joint_acc = (self.joint_vel - self._last_joint_vel) / self.dt
         self._last_joint_vel = self.joint_vel.clone()
-        self.torques = sim.actuator_force
+        self.torques = sim.actuator_force.to(f32)
         self.contacts = sim.contact_flags()
 
     def _update_commands(self) -> None:

@@ -71,6 +71,28 @@ def single_world_spec(terrain: Terrain, env_id: int, base: mujoco.MjSpec | None 
     return spec
 
 
+# Stand-in for an empty slot in per-world MuJoCo C models, whose sizes must all agree: a small
+# pyramid a metre under the floor, where nothing can touch it.
+_PARKED = np.array([0.0, 0.0, -1.0, 0.2, 0.2, 0.15])
+
+
+def slotted_world_spec(terrain: Terrain, env_id: int, base: mujoco.MjSpec | None = None) -> mujoco.MjSpec:
+    """One environment with all 24 pyramid slots filled (empty ones parked under the floor).
+
+    Every environment then compiles to a model of the same size, which MuJoCo's rollout needs
+    to step many worlds together.
+    """
+    spec = robot.go1_spec() if base is None else base
+    add_tunnel_shell(spec, terrain.ceiling_z, terrain.wall_y)
+    for slot in range(MAX_PYRAMIDS):
+        present = bool(terrain.mask[env_id, slot])
+        params = terrain.pyramids[env_id, slot].numpy().astype(np.float64) if present else _PARKED
+        name = slot_geom_name(slot)
+        _add_pyramid_mesh(spec, name, params)
+        _scene_geom(spec, name, type=mujoco.mjtGeom.mjGEOM_MESH, meshname=name, pos=params[:3], rgba=_rgba(params))
+    return spec
+
+
 def mesh_name(env_id: int, slot: int) -> str:
     return f"pyr_{env_id}_{slot}"
 

@@ -260,3 +260,14 @@ def test_level_mix_follows_weights():
     from envs.confined import level_counts
     assert level_counts({"easy": 1000, "medium": 1500, "hard": 1500}, 4000) == {"easy": 1000, "medium": 1500, "hard": 1500}
     assert sum(level_counts({"easy": 1, "medium": 1.5, "hard": 1.5}, 8).values()) == 8
+
+
+def test_env_on_warp_backend_learns(tmp_path):
+    env = registry.make_env("confined_hier", 8, "cpu", **{"sim.backend": "warp"})
+    assert env.unwrapped.backend == "warp"
+    runner = OnPolicyRunner(env, registry.make_train_cfg("confined_hier", num_steps_per_env=8), log_dir=None,
+                            device="cpu")
+    runner.learn(2)
+    obs = env.get_observations()
+    assert torch.isfinite(obs["policy"]).all()
+    env.unwrapped.sim.raise_on_overflow()
