@@ -69,7 +69,7 @@ class PlannerCfg:
     yaw_deg: tuple[float, ...] = (0.0, 22.5, -22.5, 45.0, -45.0)
     torso_size: tuple[float, float, float] = (0.3762, 0.0935, 0.114)  # length, width, height
     footprint_samples: tuple[int, int] = (5, 3)  # points along length, width on the bottom and top faces
-    grid_resolution: float = 0.025  # local height grid the candidates read
+    grid_resolution: float = 0.05  # local height grid the candidates read (authors: 5 cm)
     rotation_penalty: float = 0.1  # score per rad of |roll| + |pitch| + |yaw|
     replan_period_s: float = 0.2
     reach_distance: float = 0.15  # the local goal counts as reached within this distance
@@ -122,6 +122,8 @@ class RewardTermCfg:
 
 def default_penalties() -> dict[str, RewardTermCfg]:
     return {
+        # Stalling alone costs up to 20 per episode: a fall must cost more, or ending early pays.
+        "fell": RewardTermCfg("fell", -25.0, scale_by_dt=False),
         "joint_acc": RewardTermCfg("joint_acc", -2.5e-7),  # authors
         "torque": RewardTermCfg("torque", -1e-5),  # authors
         "collision": RewardTermCfg("collision", -5.0),  # authors: per thigh/calf/trunk body per step

@@ -66,12 +66,13 @@ def _timed(fn, steps: int, device: torch.device) -> float:
 
 
 def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: int, train_iterations: int,
-            level: str = "hard") -> dict:
+            level: str = "hard", train_overrides: dict | None = None, env_overrides: dict | None = None) -> dict:
     from rsl_rl.runners import OnPolicyRunner
 
     from dexloco import registry
 
-    env = registry.make_env(task, num_envs, device, overrides={"terrain.levels": json.dumps({level: 1.0})})
+    env = registry.make_env(task, num_envs, device,
+                            overrides={"terrain.levels": json.dumps({level: 1.0}), **(env_overrides or {})})
     base = env.unwrapped
     dev = base.device
     sim = base.sim
@@ -87,7 +88,7 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
     if planner.uses_planner:
         ids = planner._slices[0]
         planner_time = _timed(lambda: planner._replan(base, ids), env_steps, dev)
-    train_cfg = registry.make_train_cfg(task)
+    train_cfg = registry.make_train_cfg(task, train_overrides or {})
     with tempfile.TemporaryDirectory() as log_dir:
         runner = OnPolicyRunner(env, train_cfg, log_dir=None, device=str(dev))
         runner.learn(1)  # warm-up: allocations, first update
@@ -106,6 +107,8 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         "planner_share_of_env_step": round(planner_time / env_time, 4),
         "gpu_mem_gb": round(torch.cuda.max_memory_allocated(dev) / 2**30, 3) if dev.type == "cuda" else None,
         "solver_iterations": int(sim.mj_model.opt.iterations), "decimation": sim.decimation,
+        "train_overrides": train_overrides or {}, "env_overrides": env_overrides or {},
+        "torch_threads": torch.get_num_threads(),
         "versions": versions(),
     }
     sim.raise_on_overflow()
@@ -131,18 +134,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env-steps", type=int, default=100)
     parser.add_argument("--train-iterations", type=int, default=3)
     parser.add_argument("--out", help="write the rows as JSON here (and a .md beside it)")
+    parser.add_argument("--append", action="store_true", help="add the rows to an existing --out file")
+    parser.add_argument("overrides", nargs="*", help="config overrides: env keys, or train.KEY for the runner")
     args = parser.parse_args(argv)
     if min(args.num_envs) < 1 or min(args.sim_steps, args.env_steps, args.train_iterations) < 1:
         parser.error("sizes and step counts must be positive")
+    env_over, train_over = {}, {}
+    for word in args.overrides:
+        key, sep, value = word.partition("=")
+        if not sep:
+            parser.error(f"overrides are key=value, got {word!r}")
+        (train_over if key.startswith("train.") else env_over)[key.removeprefix("train.")] = value
     rows = []
     for k, n in enumerate(args.num_envs):
         print(f"[{k + 1}/{len(args.num_envs)}] {n} envs on {args.device} ...", file=sys.stderr, flush=True)
-        rows.append(measure(args.task, n, args.device, args.sim_steps, args.env_steps, args.train_iterations))
+        rows.append(measure(args.task, n, args.device, args.sim_steps, args.env_steps, args.train_iterations,
+                            train_overrides=train_over, env_overrides=env_over))
     table = markdown(rows)
     print(table)
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
+        if args.append and out.exists():
+            rows = json.loads(out.read_text()) + rows
+            table = markdown(rows)
         out.write_text(json.dumps(rows, indent=2) + "\n")
         out.with_suffix(".md").write_text(table)
         print(f"wrote {out} and {out.with_suffix('.md')}")

@@ -84,7 +84,7 @@ class ConfinedEnv(VecEnv):
     ``base_lin_vel``/``base_ang_vel`` (body frame), ``projected_gravity``, ``joint_pos``,
     ``joint_pos_measured`` (with calibration offsets), ``joint_vel``, ``joint_acc``, ``torques``,
     ``contacts`` (N, 17) over ``robot.CONTACT_PARTS``, ``actions``/``last_actions``, ``commands``,
-    ``target_body_xy``, ``target_reached``.
+    ``target_body_xy``, ``target_reached``, ``success``, ``fell``.
     """
 
     def __init__(self, cfg, device: str = "cpu", terrain: T.Terrain | None = None) -> None:
@@ -127,6 +127,7 @@ class ConfinedEnv(VecEnv):
         self.last_actions = torch.zeros(n, 12, device=dev)
         self._last_joint_vel = torch.zeros(n, 12, device=dev)
         self.success = torch.zeros(n, dtype=torch.bool, device=dev)
+        self.fell = torch.zeros(n, dtype=torch.bool, device=dev)
         self._episode_return = torch.zeros(n, device=dev)
         self.target_reached = torch.zeros(n, dtype=torch.bool, device=dev)
         self.episode_stats = EpisodeStats(dev)
@@ -170,7 +171,8 @@ class ConfinedEnv(VecEnv):
         self._update_commands()
         tc = self.cfg.termination
         up_z = -self.projected_gravity[:, 2]
-        fell = (self.trunk_pos[:, 2] < tc.min_trunk_height) | (up_z < tc.min_up_z)
+        fell = ((self.trunk_pos[:, 2] < tc.min_trunk_height) | (up_z < tc.min_up_z)) & ~nan
+        self.fell = fell
         terminated = self.success | fell | nan
         time_out = (self.episode_length_buf >= self.max_episode_length) & ~terminated
 

@@ -12,7 +12,8 @@ ceiling intrusion), ties broken by the same score, so the robot still heads for 
 
 The sample points of every candidate are fixed in the local frame, so the terrain is read once
 per replan on a local grid (``grid_resolution``) and each sample point looks up its nearest grid
-cell through an index computed at construction.
+cell through an index computed at construction. Candidates that differ only in height share
+their footprint: the lowest and highest admissible trunk heights are computed once per shape.
 """
 
 from __future__ import annotations
@@ -66,13 +67,18 @@ class ReactivePlanner:
         bottom = torch.cat([face, torch.full((len(face), 1), -height / 2)], -1)
         top = torch.cat([face, torch.full((len(face), 1), height / 2)], -1)
         c = cand.cpu()
-        rot = euler_matrix(c[:, 3], c[:, 4], c[:, 5])  # (C, 3, 3)
-        centre = torch.stack([c[:, 0], c[:, 1], c[:, 2]], -1)[:, None]
-        bottom_pts = torch.einsum("cij,sj->csi", rot, bottom) + centre  # (C, S, 3), local frame
-        top_pts = torch.einsum("cij,sj->csi", rot, top) + centre
-        self._bottom_z = bottom_pts[..., 2].to(self.device)
-        self._top_z = top_pts[..., 2].to(self.device)
-        pts_xy = torch.cat([bottom_pts[..., :2], top_pts[..., :2]], 1)  # (C, 2S, 2)
+        # Height only lifts a pose: validity per "shape" (x, y, roll, pitch, yaw) gives the lowest
+        # and highest admissible trunk height at once, and each candidate compares its own h.
+        shapes, self._shape_of = torch.unique(c[:, [0, 1, 3, 4, 5]], dim=0, return_inverse=True)
+        rot = euler_matrix(shapes[:, 2], shapes[:, 3], shapes[:, 4])  # (U, 3, 3)
+        centre = torch.stack([shapes[:, 0], shapes[:, 1], torch.zeros(len(shapes))], -1)[:, None]
+        bottom_pts = torch.einsum("uij,sj->usi", rot, bottom) + centre  # (U, S, 3), local frame, h = 0
+        top_pts = torch.einsum("uij,sj->usi", rot, top) + centre
+        self._bottom_off = bottom_pts[..., 2].to(self.device)
+        self._top_off = top_pts[..., 2].to(self.device)
+        self._height = c[:, 2].to(self.device)
+        self._shape_of = self._shape_of.to(self.device)
+        pts_xy = torch.cat([bottom_pts[..., :2], top_pts[..., :2]], 1)  # (U, 2S, 2)
         res = cfg.grid_resolution
         lo = pts_xy.reshape(-1, 2).min(0).values - res
         hi = pts_xy.reshape(-1, 2).max(0).values + res
@@ -98,10 +104,11 @@ class ReactivePlanner:
         grid = rotate_xy(self.grid_local.expand(len(env_ids), -1, -1), trunk_yaw) + trunk_xy[:, None]
         floor = self.terrain.floor_height(env_ids, grid)  # (K, G)
         ceiling = self.terrain.ceiling_height(env_ids, grid)
-        floor_at = floor[:, self._bottom_idx]  # (K, C, S)
-        ceiling_at = ceiling[:, self._top_idx]
-        into_floor = (floor_at - self._bottom_z).clamp(min=0).amax(-1)
-        into_ceiling = (self._top_z - ceiling_at).clamp(min=0).amax(-1)
+        lowest = (floor[:, self._bottom_idx] - self._bottom_off).amax(-1)  # (K, U): least trunk height
+        highest = (ceiling[:, self._top_idx] - self._top_off).amin(-1)  # (K, U): greatest trunk height
+        h = self._height
+        into_floor = (lowest[:, self._shape_of] - h).clamp(min=0)
+        into_ceiling = (h - highest[:, self._shape_of]).clamp(min=0)
         return into_floor + into_ceiling
 
     def plan(self, env_ids: torch.Tensor, trunk_xy: torch.Tensor, trunk_yaw: torch.Tensor,

@@ -3,7 +3,7 @@
 Each returns the unweighted quantity; the weight (its sign included) and whether it is scaled
 by the policy period come from the task config (``cfg.rewards``). Terms read only the env's
 public state (see :class:`envs.confined.ConfinedEnv`): ``base_lin_vel`` and ``base_ang_vel``
-(body frame), ``joint_acc``, ``torques``, ``contacts``, ``actions`` / ``last_actions``,
+(body frame), ``fell``, ``joint_acc``, ``torques``, ``contacts``, ``actions`` / ``last_actions``,
 ``target_body_xy`` (where the robot is sent, body frame), ``target_reached``, ``commands``,
 ``trunk_height``, ``trunk_roll``, ``trunk_pitch``, ``joint_pos`` and ``soft_joint_limits``.
 """
@@ -30,6 +30,12 @@ def term(fn: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
 def goal_reached(env) -> torch.Tensor:
     """1 at the step the robot comes within reach of its target (global goal, or local goal)."""
     return env.target_reached.float()
+
+
+@term
+def fell(env) -> torch.Tensor:
+    """1 at the step the episode ends in a fall; its penalty outweighs what ending early would save."""
+    return env.fell.float()
 
 
 @term

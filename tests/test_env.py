@@ -185,7 +185,7 @@ def _fake_env(**kw):
     n = 2
     base = dict(num_envs=n, device=torch.device("cpu"), base_lin_vel=torch.tensor([[0.3, 0.4, 0.0], [0.05, 0.0, 0.0]]),
                 base_ang_vel=torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, -0.5]]),
-                target_body_xy=torch.tensor([[1.0, 0.0], [0.0, 2.0]]), target_reached=torch.tensor([True, False]),
+                target_body_xy=torch.tensor([[1.0, 0.0], [0.0, 2.0]]), target_reached=torch.tensor([True, False]), fell=torch.tensor([False, True]),
                 joint_acc=torch.full((n, 12), 2.0), torques=torch.full((n, 12), 3.0),
                 contacts=torch.zeros(n, 17, dtype=torch.bool), actions=torch.ones(n, 12), last_actions=torch.zeros(n, 12),
                 commands=torch.tensor([[0.5, 0.0, 1.0, 0.27, 0.1, -0.1], [0.0, 0.5, 0.0, 0.25, 0.0, 0.0]]),
@@ -202,6 +202,7 @@ def test_reward_terms_by_hand():
     env.joint_pos[1, 0] = 1.3
     approx = pytest.approx
     assert terms.goal_reached(env).tolist() == [1.0, 0.0]
+    assert terms.fell(env).tolist() == [0.0, 1.0]
     assert terms.stalling(env, min_speed=0.1).tolist() == [0.0, 1.0]
     assert terms.exploration(env).tolist() == approx([0.6, 0.0])
     assert terms.joint_acc(env).tolist() == approx([48.0, 48.0])
