@@ -33,6 +33,15 @@ CAPACITY_OVERFLOWS = (mjw.OverflowType.NEFC | mjw.OverflowType.BROADPHASE | mjw.
                       | mjw.OverflowType.NJMAX_NNZ | mjw.OverflowType.CCD | mjw.OverflowType.EPA_HORIZON)
 
 
+MAX_SPEED = 1e3  # rad/s or m/s: no Go1 joint or trunk gets near it (motor limits ~30 rad/s)
+
+
+def diverged(qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
+    """Worlds whose state is NaN/Inf or moves faster than MAX_SPEED: the integration blew up."""
+    finite = torch.isfinite(qpos).all(dim=1) & torch.isfinite(qvel).all(dim=1)
+    return ~finite | (qvel.abs().amax(dim=1) > MAX_SPEED)
+
+
 class ContactOverflowError(RuntimeError):
     """A contact or constraint pool of MuJoCo-Warp ran out: the physics of some worlds is wrong."""
 
@@ -248,8 +257,8 @@ class BatchedSim:
 
     # ------------------------------------------------------------------ health
     def nan_worlds(self) -> torch.Tensor:
-        """Boolean (N,) of worlds whose state holds NaN or Inf (on the device; no sync)."""
-        return ~(torch.isfinite(self.qpos).all(dim=1) & torch.isfinite(self.qvel).all(dim=1))
+        """Boolean (N,) of worlds whose state holds NaN, Inf or a blown-up speed (on the device; no sync)."""
+        return diverged(self.qpos, self.qvel)
 
     def overflowed_worlds(self) -> torch.Tensor:
         """Boolean (N,) of worlds whose contact or constraint pools overflowed since the last clear."""

@@ -21,7 +21,7 @@ import torch
 from mujoco import rollout as mj_rollout
 
 from dexloco import robot
-from dexloco.sim import ContactOverflowError
+from dexloco.sim import ContactOverflowError, diverged
 
 _STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 _OVERFLOW_WARNINGS = (mujoco.mjtWarning.mjWARN_CONTACTFULL, mujoco.mjtWarning.mjWARN_CNSTRFULL)
@@ -187,8 +187,8 @@ class MujocoSim:
 
     # ------------------------------------------------------------------ health and contacts
     def nan_worlds(self) -> torch.Tensor:
-        """Worlds whose state is NaN/Inf now or went bad during the last step (MuJoCo reset them)."""
-        return self._bad | ~(torch.isfinite(self.qpos).all(dim=1) & torch.isfinite(self.qvel).all(dim=1))
+        """Worlds whose state is NaN/Inf/blown up now, or went bad during the last step (MuJoCo reset them)."""
+        return self._bad | diverged(self.qpos, self.qvel)
 
     def overflowed_worlds(self) -> torch.Tensor:
         # MuJoCo C reports a full arena per thread, not per world: all worlds are suspect

@@ -172,12 +172,11 @@ class ConfinedEnv(VecEnv):
         tc = self.cfg.termination
         up_z = -self.projected_gravity[:, 2]
         fell = ((self.trunk_pos[:, 2] < tc.min_trunk_height) | (up_z < tc.min_up_z)) & ~nan
-        self.fell = fell
+        self.fell = fell | nan  # for the reward: a diverged world is charged as a fall
         terminated = self.success | fell | nan
         time_out = (self.episode_length_buf >= self.max_episode_length) & ~terminated
 
-        rewards = self.reward_manager.compute(self)
-        rewards = torch.where(nan | ~torch.isfinite(rewards), torch.zeros_like(rewards), rewards)
+        rewards = self.reward_manager.compute(self, diverged=nan)
         dones = terminated | time_out
         self._episode_return += rewards
 

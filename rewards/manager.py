@@ -35,10 +35,13 @@ class RewardManager:
                 self.terms.append((name, fn, dict(cfg.params), scale))
         self.episode_sums = {name: torch.zeros(num_envs, device=device) for name, *_ in self.terms}
 
-    def compute(self, env) -> torch.Tensor:
+    def compute(self, env, diverged: torch.Tensor | None = None) -> torch.Tensor:
+        """Weighted sum of the terms; in ``diverged`` worlds only terms paid on divergence count."""
         total = torch.zeros(env.num_envs, device=env.device)
         for name, fn, params, scale in self.terms:
             value = fn(env, **params) * scale
+            if diverged is not None and not fn.paid_on_divergence:
+                value = torch.where(diverged, torch.zeros_like(value), value)
             total += value
             self.episode_sums[name] += value
         return total

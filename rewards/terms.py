@@ -20,10 +20,18 @@ REWARD_TERMS: dict[str, Callable[..., torch.Tensor]] = {}
 _COLLISION_COLUMNS = [robot.CONTACT_PARTS.index(p) for p in robot.COLLISION_PARTS]
 
 
-def term(fn: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
-    """Register a reward term under its function name."""
-    REWARD_TERMS[fn.__name__] = fn
-    return fn
+def term(fn: Callable[..., torch.Tensor] | None = None, *, paid_on_divergence: bool = False):
+    """Register a reward term under its function name.
+
+    In worlds whose physics diverged (NaN or blown-up state) every term is zeroed, except those
+    registered with ``paid_on_divergence`` — the fall penalty, so that breaking the simulation
+    never pays better than falling.
+    """
+    def register(f: Callable[..., torch.Tensor]) -> Callable[..., torch.Tensor]:
+        f.paid_on_divergence = paid_on_divergence
+        REWARD_TERMS[f.__name__] = f
+        return f
+    return register(fn) if fn is not None else register
 
 
 @term
@@ -32,9 +40,10 @@ def goal_reached(env) -> torch.Tensor:
     return env.target_reached.float()
 
 
-@term
+@term(paid_on_divergence=True)
 def fell(env) -> torch.Tensor:
-    """1 at the step the episode ends in a fall; its penalty outweighs what ending early would save."""
+    """1 at the step the episode ends in a fall (or a diverged simulation); its penalty outweighs
+    what ending early would save."""
     return env.fell.float()
 
 
