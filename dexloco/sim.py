@@ -78,7 +78,42 @@ def _warp_device(dev: torch.device) -> str:
     return "cpu" if dev.type == "cpu" else f"cuda:{dev.index}"
 
 
-class BatchedSim:
+class StateViews:
+    """Named slices of ``qpos``/``qvel`` shared by both physics backends (free joint first)."""
+
+    qpos: torch.Tensor
+    qvel: torch.Tensor
+
+    @property
+    def trunk_pos(self) -> torch.Tensor:
+        """World position of the trunk, (N, 3) (a view into qpos)."""
+        return self.qpos[:, 0:3]
+
+    @property
+    def trunk_quat(self) -> torch.Tensor:
+        """Trunk orientation (w, x, y, z), (N, 4)."""
+        return self.qpos[:, 3:7]
+
+    @property
+    def trunk_lin_vel(self) -> torch.Tensor:
+        """Trunk linear velocity in the world frame, (N, 3)."""
+        return self.qvel[:, 0:3]
+
+    @property
+    def trunk_ang_vel(self) -> torch.Tensor:
+        """Trunk angular velocity in the body frame (MuJoCo's free-joint convention), (N, 3)."""
+        return self.qvel[:, 3:6]
+
+    @property
+    def joint_pos(self) -> torch.Tensor:
+        return self.qpos[:, 7:]
+
+    @property
+    def joint_vel(self) -> torch.Tensor:
+        return self.qvel[:, 6:]
+
+
+class BatchedSim(StateViews):
     """N independent copies of one MuJoCo model, stepped by MuJoCo-Warp.
 
     Args:
@@ -149,34 +184,6 @@ class BatchedSim:
     @property
     def is_cuda(self) -> bool:
         return self.device.type == "cuda"
-
-    @property
-    def trunk_pos(self) -> torch.Tensor:
-        """World position of the trunk, (N, 3) (a view into qpos)."""
-        return self.qpos[:, 0:3]
-
-    @property
-    def trunk_quat(self) -> torch.Tensor:
-        """Trunk orientation (w, x, y, z), (N, 4)."""
-        return self.qpos[:, 3:7]
-
-    @property
-    def trunk_lin_vel(self) -> torch.Tensor:
-        """Trunk linear velocity in the world frame, (N, 3)."""
-        return self.qvel[:, 0:3]
-
-    @property
-    def trunk_ang_vel(self) -> torch.Tensor:
-        """Trunk angular velocity in the body frame (MuJoCo's free-joint convention), (N, 3)."""
-        return self.qvel[:, 3:6]
-
-    @property
-    def joint_pos(self) -> torch.Tensor:
-        return self.qpos[:, 7:]
-
-    @property
-    def joint_vel(self) -> torch.Tensor:
-        return self.qvel[:, 6:]
 
     def sensor(self, name: str) -> torch.Tensor:
         """View of one named sensor's values, (N, dim)."""

@@ -21,7 +21,7 @@ import torch
 from mujoco import rollout as mj_rollout
 
 from dexloco import robot
-from dexloco.sim import ContactOverflowError, diverged
+from dexloco.sim import ContactOverflowError, StateViews, diverged
 
 _STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 _OVERFLOW_WARNINGS = (mujoco.mjtWarning.mjWARN_CONTACTFULL, mujoco.mjtWarning.mjWARN_CNSTRFULL)
@@ -43,7 +43,7 @@ def add_backend_sensors(spec: mujoco.MjSpec) -> list[str]:
     return geoms
 
 
-class MujocoSim:
+class MujocoSim(StateViews):
     """N worlds stepped by MuJoCo C threads; see the module docstring. CPU only."""
 
     def __init__(self, models: list[mujoco.MjModel], decimation: int = 4, nthread: int | None = None,
@@ -97,31 +97,6 @@ class MujocoSim:
         self._staged: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         self._bad = torch.zeros(self.num_worlds, dtype=torch.bool)
         self._overflow = False
-
-    # ------------------------------------------------------------------ views shared with BatchedSim
-    @property
-    def trunk_pos(self) -> torch.Tensor:
-        return self.qpos[:, 0:3]
-
-    @property
-    def trunk_quat(self) -> torch.Tensor:
-        return self.qpos[:, 3:7]
-
-    @property
-    def trunk_lin_vel(self) -> torch.Tensor:
-        return self.qvel[:, 0:3]
-
-    @property
-    def trunk_ang_vel(self) -> torch.Tensor:
-        return self.qvel[:, 3:6]
-
-    @property
-    def joint_pos(self) -> torch.Tensor:
-        return self.qpos[:, 7:]
-
-    @property
-    def joint_vel(self) -> torch.Tensor:
-        return self.qvel[:, 6:]
 
     def model_field(self, name: str) -> torch.Tensor:
         """A writable (N, ...) staging copy of a per-world model field, applied at the next step."""
