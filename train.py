@@ -1,12 +1,14 @@
 """Train a dexloco task with rsl-rl's PPO.
 
-    python train.py task=confined_hier [num_envs=4096] [max_iterations=1500] [seed=0] [device=cuda]
+    python train.py task=confined_hier [num_envs=4096] [max_iterations=1500] [max_minutes=M] [seed=0] [device=cuda]
                     [run_name=NAME] [resume=PATH] [log_root=logs] [section.field=value ...]
                     [train.section.field=value ...]
 
 Writes logs/<task>/<timestamp>[_<run_name>]/: config.json (the resolved env and train configs),
 tensorboard events, progress.csv (one row per iteration) and model_<it>.pt checkpoints, each
 written atomically and carrying its run config. One progress line per iteration with an ETA.
+``max_minutes`` ends the run cleanly (with a checkpoint) once that much time has passed; resume
+continues it.
 """
 
 from __future__ import annotations
@@ -24,7 +26,11 @@ from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_
                          parse_kv, pick_device, run_main, split_overrides)
 from dexloco.config import apply_overrides
 
-OWNED = {"task", "num_envs", "max_iterations", "seed", "device", "run_name", "resume", "log_root"}
+OWNED = {"task", "num_envs", "max_iterations", "max_minutes", "seed", "device", "run_name", "resume", "log_root"}
+
+
+class TimeBudgetReached(Exception):
+    """Raised between iterations once ``max_minutes`` have passed; the run then saves and ends."""
 
 
 class CheckpointingRunner(OnPolicyRunner):
@@ -44,7 +50,9 @@ class CheckpointingRunner(OnPolicyRunner):
 class Progress:
     """One line per iteration, and the same figures as a CSV row."""
 
-    def __init__(self, env, steps_per_iteration: int, first_it: int, total_it: int, csv_path: Path | None) -> None:
+    def __init__(self, env, steps_per_iteration: int, first_it: int, total_it: int, csv_path: Path | None,
+                 max_seconds: float | None = None) -> None:
+        self.max_seconds = max_seconds
         self.env = env.unwrapped
         self.steps_per_iteration = steps_per_iteration
         self.first_it, self.total_it = first_it, total_it
@@ -72,6 +80,8 @@ class Progress:
             with self.csv_path.open("a") as f:
                 f.write(f"{it},{self.env_steps},{elapsed:.2f},{rate:.1f},{ret:.5f},{success:.5f},"
                         + ",".join(f"{v:.5f}" for v in levels) + "\n")
+        if self.max_seconds is not None and elapsed >= self.max_seconds and it + 1 < self.total_it:
+            raise TimeBudgetReached
 
 
 def _hms(seconds: float) -> str:
@@ -102,6 +112,14 @@ def main(argv: list[str]) -> int:
         env_over["seed"] = train_over["seed"] = str(seed)
     if "max_iterations" in own:
         train_over["max_iterations"] = str(parse_int("max_iterations", own["max_iterations"], 1))
+    max_seconds = None
+    if "max_minutes" in own:
+        try:
+            max_seconds = 60.0 * float(own["max_minutes"])
+        except ValueError:
+            raise UsageError(f"max_minutes must be a number, got {own['max_minutes']!r}") from None
+        if max_seconds <= 0:
+            raise UsageError("max_minutes must be positive")
     if "run_name" in own:
         train_over["run_name"] = own["run_name"]
     env_cfg = apply_overrides(env_cfg, env_over)
@@ -127,11 +145,16 @@ def main(argv: list[str]) -> int:
         start_it = runner.current_learning_iteration + 1
         print(f"[train] resumed from {own['resume']} at iteration {start_it}")
     steps_per_it = train_cfg.num_steps_per_env * env_cfg.num_envs
-    progress = Progress(env, steps_per_it, start_it, start_it + train_cfg.max_iterations, run_dir / "progress.csv")
+    progress = Progress(env, steps_per_it, start_it, start_it + train_cfg.max_iterations, run_dir / "progress.csv",
+                        max_seconds)
     runner.iteration_callbacks.append(progress)
     print(f"[train] task {task}: {env_cfg.num_envs} envs on {device}, {train_cfg.max_iterations} iterations "
           f"of {steps_per_it:,} env steps; writing {run_dir}", flush=True)
-    runner.learn(train_cfg.max_iterations)
+    try:
+        runner.learn(train_cfg.max_iterations)
+    except TimeBudgetReached:
+        runner.save(str(run_dir / f"model_{runner.current_learning_iteration}.pt"))
+        print(f"[train] max_minutes reached after iteration {runner.current_learning_iteration + 1}; saved")
     env.unwrapped.sim.raise_on_overflow()
     print(f"[train] done: {progress.env_steps:,} env steps; checkpoints in {run_dir}")
     return 0
