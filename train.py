@@ -25,6 +25,7 @@ from dexloco import registry
 from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_json, load_checkpoint, parse_int,
                          parse_kv, pick_device, run_main, split_overrides)
 from dexloco.config import apply_overrides
+from dexloco.distributed import context_from_env, rank_device, rank_seeds
 
 OWNED = {"task", "num_envs", "max_iterations", "max_minutes", "seed", "device", "run_name", "resume", "log_root"}
 
@@ -84,6 +85,19 @@ class Progress:
             raise TimeBudgetReached
 
 
+def make_run_dir(log_root: Path, task: str, run_name: str) -> Path:
+    """logs/<task>/<timestamp>[_<run_name>]; a suffix keeps an existing folder untouched."""
+    stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    name = stamp + (f"_{run_name}" if run_name else "")
+    run_dir = log_root / task / name
+    suffix = 1
+    while run_dir.exists():
+        run_dir = run_dir.with_name(f"{name}-{suffix}")
+        suffix += 1
+    run_dir.mkdir(parents=True)
+    return run_dir
+
+
 def _hms(seconds: float) -> str:
     seconds = int(seconds)
     return f"{seconds // 3600:d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
@@ -96,7 +110,11 @@ def main(argv: list[str]) -> int:
         raise UsageError(f"task=NAME is required; known tasks: {', '.join(registry.task_names())}")
     task = own["task"]
     spec = registry.get(task)
-    device = pick_device(own.get("device"))
+    try:
+        ctx = context_from_env()
+        device = rank_device(ctx, pick_device(own.get("device")))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
     checkpoint = None
     if own.get("resume"):
         checkpoint, previous = load_checkpoint(own["resume"])
@@ -125,19 +143,21 @@ def main(argv: list[str]) -> int:
     env_cfg = apply_overrides(env_cfg, env_over)
     train_cfg = apply_overrides(train_cfg, {"experiment_name": task, **train_over})
     command = "python train.py " + " ".join(shlex.quote(a) for a in argv)
-    run = RunConfig(task, env_cfg, train_cfg, world_size=1, command=command)
+    run = RunConfig(task, env_cfg, train_cfg, world_size=ctx.world_size, command=command)
+    if ctx.distributed:  # each rank its own terrains and noise; the saved config is rank 0's
+        try:
+            seed, terrain_seed = rank_seeds(env_cfg.seed, env_cfg.terrain.seed, ctx)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        env_cfg = apply_overrides(env_cfg, {"seed": seed, "terrain.seed": terrain_seed})
+        print(f"[train] rank {ctx.rank}/{ctx.world_size} on {device}: num_envs={env_cfg.num_envs} per rank "
+              f"({env_cfg.num_envs * ctx.world_size} in all), terrain seed {terrain_seed}", flush=True)
 
     env = registry.make_env(task, cfg=env_cfg, device=device)  # fails before anything is written
-    stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
-    name = stamp + (f"_{train_cfg.run_name}" if train_cfg.run_name else "")
-    run_dir = Path(own.get("log_root", "logs")) / task / name
-    suffix = 1
-    while run_dir.exists():
-        run_dir = run_dir.with_name(f"{name}-{suffix}")
-        suffix += 1
-    run_dir.mkdir(parents=True)
-    atomic_write_json(run_dir / "config.json", run.to_json())
-    runner = CheckpointingRunner(env, train_cfg.to_rsl_rl(), str(run_dir), device, run)
+    run_dir = make_run_dir(Path(own.get("log_root", "logs")), task, train_cfg.run_name) if ctx.is_main else None
+    if run_dir is not None:
+        atomic_write_json(run_dir / "config.json", run.to_json())
+    runner = CheckpointingRunner(env, train_cfg.to_rsl_rl(), None if run_dir is None else str(run_dir), device, run)
     start_it = 0
     if checkpoint is not None:
         runner.alg.load(checkpoint, None, True)
@@ -145,15 +165,16 @@ def main(argv: list[str]) -> int:
         start_it = runner.current_learning_iteration + 1
         print(f"[train] resumed from {own['resume']} at iteration {start_it}")
     steps_per_it = train_cfg.num_steps_per_env * env_cfg.num_envs
-    progress = Progress(env, steps_per_it, start_it, start_it + train_cfg.max_iterations, run_dir / "progress.csv",
-                        max_seconds)
+    progress = Progress(env, steps_per_it * ctx.world_size, start_it, start_it + train_cfg.max_iterations,
+                        None if run_dir is None else run_dir / "progress.csv", max_seconds)
     runner.iteration_callbacks.append(progress)
     print(f"[train] task {task}: {env_cfg.num_envs} envs on {device}, {train_cfg.max_iterations} iterations "
           f"of {steps_per_it:,} env steps; writing {run_dir}", flush=True)
     try:
         runner.learn(train_cfg.max_iterations)
     except TimeBudgetReached:
-        runner.save(str(run_dir / f"model_{runner.current_learning_iteration}.pt"))
+        if run_dir is not None:
+            runner.save(str(run_dir / f"model_{runner.current_learning_iteration}.pt"))
         print(f"[train] max_minutes reached after iteration {runner.current_learning_iteration + 1}; saved")
     env.unwrapped.sim.raise_on_overflow()
     print(f"[train] done: {progress.env_steps:,} env steps; checkpoints in {run_dir}")

@@ -1,0 +1,68 @@
+"""Multi-GPU training with torchrun and rsl-rl's distributed PPO.
+
+    torchrun --nproc_per_node=N train.py task=confined_hier num_envs=4096
+
+``num_envs`` is **per rank**: N ranks simulate N × num_envs environments together, each rank on
+``cuda:<LOCAL_RANK>`` with its own terrains. rsl-rl averages the gradients over ranks (NCCL).
+Terrain seeds are spread so that no two ranks share one and none reaches the evaluation seeds;
+rank 0 alone writes the run directory (config, events, progress, checkpoints).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+from cfg.base import EVAL_SEED_OFFSET
+
+RANK_SEED_STRIDE = 10_007  # terrain and sampling seeds of rank r: seed + r · stride
+
+
+@dataclass(frozen=True)
+class DistContext:
+    rank: int = 0
+    local_rank: int = 0
+    world_size: int = 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def context_from_env(environ: dict[str, str] | None = None) -> DistContext:
+    """The torchrun variables (WORLD_SIZE, RANK, LOCAL_RANK); a single process without them."""
+    env = os.environ if environ is None else environ
+    try:
+        world = int(env.get("WORLD_SIZE", "1"))
+        rank = int(env.get("RANK", "0"))
+        local = int(env.get("LOCAL_RANK", "0"))
+    except ValueError as exc:
+        raise ValueError(f"bad torchrun environment: {exc}") from None
+    if world < 1 or not 0 <= rank < world or not 0 <= local < world:
+        raise ValueError(f"bad torchrun environment: RANK={rank} LOCAL_RANK={local} WORLD_SIZE={world}")
+    return DistContext(rank, local, world)
+
+
+def rank_seeds(seed: int, terrain_seed: int, ctx: DistContext) -> tuple[int, int]:
+    """(sampling seed, terrain seed) of this rank; distinct across ranks, below the eval seeds."""
+    offset = ctx.rank * RANK_SEED_STRIDE
+    terrain = terrain_seed + offset
+    if ctx.world_size > 1 and terrain_seed + (ctx.world_size - 1) * RANK_SEED_STRIDE >= EVAL_SEED_OFFSET:
+        raise ValueError(f"terrain.seed={terrain_seed} with {ctx.world_size} ranks would reach the evaluation seeds")
+    return seed + offset, terrain
+
+
+def rank_device(ctx: DistContext, requested: str) -> str:
+    """rsl-rl requires cuda:<LOCAL_RANK> for each rank."""
+    if not ctx.distributed:
+        return requested
+    import torch
+
+    if torch.cuda.device_count() <= ctx.local_rank:
+        raise ValueError(f"torchrun rank {ctx.rank} needs cuda:{ctx.local_rank}, but this machine has "
+                         f"{torch.cuda.device_count()} CUDA devices")
+    return f"cuda:{ctx.local_rank}"
