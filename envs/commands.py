@@ -1,9 +1,11 @@
 """What each task tells the robot: global goal, the planner's local goal, or skill commands.
 
-Replanning runs on a fixed stagger: at policy step t the planner serves environments
-``t mod P, t mod P + P, …`` (P = replan period in steps), so every environment replans every P
-steps, the planner's cost per step is constant and no host synchronisation is needed. Until an
-environment's first replan after a reset its local goal is the pose straight ahead.
+The local goal is kept until the robot comes within ``reach_distance`` of it (the authors'
+switch distance) or it grows older than ``max_goal_age_s``; then the planner replaces it.
+Planning runs on a fixed stagger: at policy step t the planner evaluates environments
+``t mod P, t mod P + P, …`` (P = replan period in steps) and the result is taken where the
+current goal is due, so the planner's cost per step is constant and needs no host sync. A
+fresh episode's first local goal is the pose straight ahead, refined within P steps.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ class Commands:
         self.local_pose = torch.zeros(n, 6, device=dev)  # world (x, y, h, roll, pitch, yaw)
         self.plan_valid = torch.ones(n, dtype=torch.bool, device=dev)
         self.local_rewarded = torch.zeros(n, dtype=torch.bool, device=dev)
+        self.goal_age = torch.zeros(n, dtype=torch.long, device=dev)  # steps since the local goal was set
+        self.max_age = max(1, int(round(planner_cfg.max_goal_age_s / env.dt)))
         self._tick = 0
         self._slices = [torch.arange(n, device=dev)[k::self.period] for k in range(self.period)]
         self._ahead = torch.tensor([planner.cfg.x[0] if planner.cfg.x else 0.5, 0.0], device=dev)
@@ -47,19 +51,29 @@ class Commands:
         self.local_pose = torch.where(mask[:, None], pose, self.local_pose)
         self.local_rewarded &= ~mask
         self.plan_valid |= mask
+        # a fresh episode takes the next plan that comes, whatever its stagger slot
+        self.goal_age = torch.where(mask, torch.full_like(self.goal_age, self.max_age), self.goal_age)
 
     def replan_all(self, env) -> None:
         ids = torch.arange(env.num_envs, device=env.device)
-        self._replan(env, ids)
+        self._replan(env, ids, force=True)
 
-    def _replan(self, env, ids: torch.Tensor) -> None:
+    def due(self, env) -> torch.Tensor:
+        """Envs whose local goal should be replaced: reached, or too old."""
+        near = (self.local_pose[:, :2] - env.trunk_pos[:, :2]).norm(dim=1) < self.reach_distance
+        return near | (self.goal_age >= self.max_age)
+
+    def _replan(self, env, ids: torch.Tensor, force: bool = False) -> None:
         pose, valid = self.planner.plan(env.terrain_ids[ids], env.trunk_pos[ids, :2], env.trunk_yaw[ids],
                                         self.goal_xy[ids])
-        self.local_pose[ids] = pose
-        self.plan_valid[ids] = valid
-        self.local_rewarded[ids] = False
+        take = torch.ones_like(valid) if force else self.due(env)[ids]
+        self.local_pose[ids] = torch.where(take[:, None], pose, self.local_pose[ids])
+        self.plan_valid[ids] = torch.where(take, valid, self.plan_valid[ids])
+        self.local_rewarded[ids] &= ~take
+        self.goal_age[ids] = torch.where(take, torch.zeros_like(self.goal_age[ids]), self.goal_age[ids])
 
     def step(self, env) -> None:
+        self.goal_age += 1
         if self.uses_planner:
             ids = self._slices[self._tick % self.period]
             if len(ids):

@@ -164,10 +164,10 @@ class ConfinedEnv(VecEnv):
 
         self._update_state()
         nan = self.sim.nan_worlds()
-        self.command_manager.step(self)
         distance = self.command_manager.global_distance(self)
         self.success = (distance < self.cfg.termination.goal_distance) & ~nan
         self.target_reached = self.command_manager.target_reached(self, self.success)
+        self.command_manager.step(self)  # after the check: a reached local goal is paid, then replaced
         self._update_commands()
         tc = self.cfg.termination
         up_z = -self.projected_gravity[:, 2]
