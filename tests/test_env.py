@@ -272,3 +272,18 @@ def test_env_on_warp_backend_learns(tmp_path):
     obs = env.get_observations()
     assert torch.isfinite(obs["policy"]).all()
     env.unwrapped.sim.raise_on_overflow()
+
+
+def test_local_goals_are_paid_then_replaced():
+    env = registry.make_env("confined_hier", 4, "cpu", **{"domain_rand.enabled": False})
+    base = env.unwrapped
+    cm = base.command_manager
+    reached = torch.zeros(4)
+    for _ in range(100):  # carry the trunks forward at 0.75 m/s
+        base.sim.qpos[:, 0] += 0.015
+        _, rew, _, _ = env.step(torch.zeros(4, 12))
+        reached += base.target_reached.float()
+    assert (reached >= 1).all(), "walking towards the local goals reaches them"
+    ahead = cm.local_pose[:, 0] - base.trunk_pos[:, 0]
+    assert (ahead > 0).all(), "a reached local goal is replaced by one further on"
+    assert (cm.goal_age <= cm.max_age).all()
