@@ -65,13 +65,9 @@ def make_env_cfg(task: str, overrides: dict[str, Any] | None = None, **kw: Any):
     return apply_overrides(get(task).env_cfg(), {**(overrides or {}), **kw})
 
 
-def make_train_cfg_obj(task: str, overrides: dict[str, Any] | None = None, **kw: Any):
-    return apply_overrides(get(task).train_cfg(), {**(overrides or {}), **kw})
-
-
 def make_train_cfg(task: str, overrides: dict[str, Any] | None = None, **kw: Any) -> dict:
     """The rsl-rl OnPolicyRunner dict of a task (PPO, actor, critic, obs_groups)."""
-    return make_train_cfg_obj(task, overrides, **kw).to_rsl_rl()
+    return apply_overrides(get(task).train_cfg(), {**(overrides or {}), **kw}).to_rsl_rl()
 
 
 def make_env(task: str, num_envs: int | None = None, device: str = "cpu", overrides: dict[str, Any] | None = None,
