@@ -152,6 +152,8 @@ class BatchedSim(StateViews):
         self._terrain_geom = torch.as_tensor(mj_model.geom_bodyid == 0, device=self.device)
         self._graph = None
         self._stream = wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.is_cuda else None
+        # set-up ran on Warp's own stream; from here on everything runs on torch's
+        wp.synchronize_device(self.wp_device)
 
     # ------------------------------------------------------------------ views
     def _bind_views(self) -> None:
@@ -260,6 +262,7 @@ class BatchedSim(StateViews):
         if current.shape[0] != self.num_worlds:
             with wp.ScopedDevice(self.wp_device):
                 self.model.opt.gravity = wp.array(np.tile(current[:1], (self.num_worlds, 1)), dtype=wp.vec3)
+            wp.synchronize_device(self.wp_device)
         return wp.to_torch(self.model.opt.gravity)
 
     # ------------------------------------------------------------------ health
