@@ -1,6 +1,6 @@
 """The paper's evaluation: success rate, collisions and time to goal on unseen terrains.
 
-    python benchmark.py checkpoint=PATH [checkpoint=PATH2 ...] [envs_per_level=100] [trials=10]
+    python benchmark.py checkpoint=PATH [checkpoint=PATH2 ...] [envs_per_level=100] [trials=10] [levels=easy,medium,hard]
                         [seed=0] [terrain=FILE.npz] [device=cuda] [batch=3000] [out=PATH.json]
 
 Protocol (as the paper): 100 easy, 100 medium and 100 hard terrains drawn from evaluation seeds
@@ -9,7 +9,8 @@ observation noise, no domain randomisation, the final goal (no curriculum). ``te
 evaluates on your own terrains instead: a ``.npz`` with ``pyramids`` (E, 24, 6) float of
 (x, y, z, l, w, h) per slot, ``mask`` (E, 24) bool and ``level`` (E,) names (see
 ``envs.terrain.Terrain.save``); every terrain runs ``trials`` times and results are grouped by
-level name. Writes JSON and Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and
+level name. Besides success, collisions and time to goal, each level reports the mean progress
+(furthest trunk x beyond the start, m) of all its trials. Writes JSON and Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and
 a bar chart PNG beside them; with several checkpoints the tables stand side by side. The env
 steps a run needed to converge are read from the progress.csv beside each checkpoint.
 """
@@ -34,17 +35,22 @@ from dexloco.metrics import PAPER, convergence_steps, read_progress
 from dexloco.throughput import device_name
 from envs import terrain as T
 
-OWNED = {"checkpoint", "envs_per_level", "trials", "seed", "terrain", "device", "batch", "out"}
+OWNED = {"checkpoint", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "out"}
 _COLLISION_COLUMNS = [robot.CONTACT_PARTS.index(p) for p in robot.COLLISION_PARTS]
 
 
-def evaluation_terrain(envs_per_level: int, seed: int, file: str | None) -> T.Terrain:
+def evaluation_terrain(envs_per_level: int, seed: int, file: str | None, levels: list[str]) -> T.Terrain:
     if file:
         try:
             return T.Terrain.load(file)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-    return T.generate({level: envs_per_level for level in T.LEVELS}, seed=EVAL_SEED_OFFSET + seed)
+    unknown = [lv for lv in levels if lv not in T.LEVELS]
+    if unknown or not levels:
+        raise UsageError(f"levels must be a comma-separated subset of {','.join(T.LEVELS)}, got {','.join(levels)!r}")
+    # one generator per level: the easy set is the same whether or not medium and hard run too
+    return T.Terrain.concat([T.generate({lv: envs_per_level}, seed=EVAL_SEED_OFFSET + seed + 7 * T.LEVELS.index(lv))
+                             for lv in levels])
 
 
 def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int, device: str, seed: int,
@@ -61,10 +67,13 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
     success = torch.zeros(n, dtype=torch.bool, device=dev)
     collisions = torch.zeros(n, device=dev)
     duration = torch.zeros(n, device=dev)
+    start_x = float(cases.start_xy[0])
+    furthest = torch.full((n,), start_x, device=dev)
     obs = env.get_observations()
     with torch.inference_mode():
         for t in range(base.max_episode_length + 1):
             active = ~finished
+            furthest = torch.where(active, torch.maximum(furthest, base.trunk_pos[:, 0]), furthest)
             obs, _, dones, _ = env.step(policy(obs))
             collisions += active * base.contacts[:, _COLLISION_COLUMNS].sum(1)
             newly = dones & active
@@ -75,7 +84,8 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
                 break
     base.sim.raise_on_overflow()
     return {"success": success.cpu().numpy(), "collisions": collisions.cpu().numpy(),
-            "time_s": duration.cpu().numpy(), "level": np.array(cases.level)}
+            "time_s": duration.cpu().numpy(), "progress_m": (furthest - start_x).cpu().numpy(),
+            "level": np.array(cases.level)}
 
 
 def summarise(trials: dict[str, np.ndarray]) -> dict:
@@ -86,7 +96,8 @@ def summarise(trials: dict[str, np.ndarray]) -> dict:
         out[level] = {"success_rate": float(trials["success"][sel].mean()), "trials": int(sel.sum()),
                       "successes": int(ok.sum()),
                       "mean_collisions": float(trials["collisions"][ok].mean()) if ok.any() else None,
-                      "mean_time_s": float(trials["time_s"][ok].mean()) if ok.any() else None}
+                      "mean_time_s": float(trials["time_s"][ok].mean()) if ok.any() else None,
+                      "mean_progress_m": float(trials["progress_m"][sel].mean())}
     return out
 
 
@@ -153,7 +164,8 @@ def main(argv: list[str]) -> int:
     batch = parse_int("batch", own.get("batch", "3000"), 1)
     device = pick_device(own.get("device"))
     loaded = [(path, *load_checkpoint(path)) for path in checkpoints]  # every input checked before any work
-    terrain = evaluation_terrain(envs_per_level, seed, own.get("terrain"))
+    levels = [lv for lv in own.get("levels", ",".join(T.LEVELS)).split(",") if lv]
+    terrain = evaluation_terrain(envs_per_level, seed, own.get("terrain"), levels)
     out = Path(own.get("out") or Path("logs") / "benchmark" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S") /
                "benchmark.json")
     if out.suffix != ".json":

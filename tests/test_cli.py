@@ -113,7 +113,7 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
     assert set(data["levels"]) == {"easy", "medium", "hard"}
     for level in data["levels"].values():
         assert 0.0 <= level["success_rate"] <= 1.0 and level["trials"] == 2
-        assert "mean_collisions" in level and "mean_time_s" in level
+        assert "mean_collisions" in level and "mean_time_s" in level and level["mean_progress_m"] > -1.0
     assert out.with_suffix(".md").is_file() and out.with_suffix(".png").stat().st_size > 5_000
 
 
@@ -141,6 +141,8 @@ def test_corrupt_and_foreign_checkpoints(trained, tmp_path):
     torn.write_bytes((run_dir / "model_1.pt").read_bytes()[:5000])
     res = run("play.py", f"checkpoint={torn}")
     assert res.returncode != 0 and "cannot be read" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    res = run("benchmark.py", f"checkpoint={run_dir / 'model_1.pt'}", "levels=easy,extreme", f"out={tmp_path / 'b.json'}")
+    assert res.returncode != 0 and "levels must be" in res.stderr and not (tmp_path / "b.json").exists()
     logs = tmp_path / "logs"
     res = run("train.py", "task=confined_e2e", f"resume={run_dir / 'model_1.pt'}", f"log_root={logs}")
     assert res.returncode != 0 and "trained on 'confined_hier'" in res.stderr
