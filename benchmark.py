@@ -17,7 +17,6 @@ steps a run needed to converge are read from the progress.csv beside each checkp
 
 from __future__ import annotations
 
-import json
 import shlex
 import sys
 import time

@@ -14,7 +14,6 @@ continues it.
 from __future__ import annotations
 
 import shlex
-import sys
 import time
 from datetime import datetime
 from pathlib import Path

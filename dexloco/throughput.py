@@ -16,7 +16,6 @@ import json
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -89,14 +88,13 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         ids = planner._slices[0]
         planner_time = _timed(lambda: planner._replan(base, ids), env_steps, dev)
     train_cfg = registry.make_train_cfg(task, train_overrides or {})
-    with tempfile.TemporaryDirectory() as log_dir:
-        runner = OnPolicyRunner(env, train_cfg, log_dir=None, device=str(dev))
-        runner.learn(1)  # warm-up: allocations, first update
-        _sync(dev)
-        start = time.perf_counter()
-        runner.learn(train_iterations)
-        _sync(dev)
-        train_time = time.perf_counter() - start
+    runner = OnPolicyRunner(env, train_cfg, log_dir=None, device=str(dev))
+    runner.learn(1)  # warm-up: allocations, first update
+    _sync(dev)
+    start = time.perf_counter()
+    runner.learn(train_iterations)
+    _sync(dev)
+    train_time = time.perf_counter() - start
     train_steps = train_iterations * train_cfg["num_steps_per_env"] * num_envs
     row = {
         "task": task, "level": level, "device": device_name(dev), "backend": base.backend, "num_envs": num_envs,

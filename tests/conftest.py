@@ -10,7 +10,6 @@ import torch
 from dexloco import robot
 from dexloco.sim import BatchedSim, flat_floor_spec
 from envs import terrain as T
-from envs import tunnel
 
 FLAT_WORLDS = 8
 

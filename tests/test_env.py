@@ -10,10 +10,9 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 
 from cfg.base import ConfinedEnvCfg, PlannerCfg, RewardTermCfg
-from dexloco import registry, robot
+from dexloco import registry
 from dexloco.config import ConfigError, apply_overrides, from_dict, to_dict
 from dexloco.managers import DomainRandomization, GoalCurriculum
-from envs import terrain as T
 from envs.observations import scan_points
 from planners.reactive import ReactivePlanner, candidate_grid
 from rewards import terms

@@ -22,7 +22,7 @@ NON_FEET = [PART[p] for p in robot.COLLISION_PARTS]
 
 def _upright(quat: np.ndarray) -> np.ndarray:
     """z component of the trunk's up axis in the world frame (1 = upright)."""
-    w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
+    x, y = quat[..., 1], quat[..., 2]
     return 1 - 2 * (x * x + y * y)
 
 
