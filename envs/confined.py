@@ -117,6 +117,9 @@ class ConfinedEnv(VecEnv):
 
         n, dev = self.num_envs, self.device
         self.default_joint_pos = torch.tensor(robot.STANDING_POSE, dtype=torch.float32, device=dev)
+        # constants made once: a host-to-device copy inside step() would wait for the GPU
+        self._down = torch.tensor([0.0, 0.0, -1.0], device=dev).expand(n, 3)
+        self._start_xy = torch.tensor(self.terrain.start_xy, device=dev)
         m = self.sim.mj_model
         limits = torch.tensor(m.jnt_range[1:], dtype=torch.float32, device=dev)  # skip the free joint
         mid, half = limits.mean(1), (limits[:, 1] - limits[:, 0]) / 2
@@ -197,8 +200,7 @@ class ConfinedEnv(VecEnv):
         self.trunk_height = self.trunk_pos[:, 2]
         self.base_lin_vel = quat_rotate_inverse(self.trunk_quat, sim.trunk_lin_vel.to(f32))
         self.base_ang_vel = sim.trunk_ang_vel.to(f32)
-        gravity = torch.tensor([0.0, 0.0, -1.0], device=self.device).expand(self.num_envs, 3)
-        self.projected_gravity = quat_rotate_inverse(self.trunk_quat, gravity)
+        self.projected_gravity = quat_rotate_inverse(self.trunk_quat, self._down)
         self.trunk_roll, self.trunk_pitch, self.trunk_yaw = euler_from_quat(self.trunk_quat)
         self.joint_pos = sim.joint_pos.to(f32)
         self.joint_pos_measured = self.joint_pos + self.joint_offset
@@ -223,8 +225,7 @@ class ConfinedEnv(VecEnv):
         def uniform(shape, scale):
             return (torch.rand(shape, device=dev, generator=g) * 2 - 1) * scale
 
-        start = torch.tensor(self.terrain.start_xy, device=dev)
-        xy = start + uniform((n, 2), rc.start_xy_noise)
+        xy = self._start_xy + uniform((n, 2), rc.start_xy_noise)
         yaw = uniform((n,), rc.yaw_noise)
         zero = torch.zeros(n, device=dev)
         quat = quat_from_euler(zero, zero, yaw)
