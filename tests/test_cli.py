@@ -155,3 +155,17 @@ def test_convergence_rule():
     at = convergence_steps(steps, success, window=5, fraction=0.95)
     assert 45_000 <= at <= 55_000
     assert convergence_steps(steps, np.zeros(100)) is None
+
+
+def test_throughput_benchmark_runs_on_cpu(tmp_path):
+    out = tmp_path / "throughput.json"
+    res = subprocess.run([sys.executable, "-m", "dexloco.throughput", "--num-envs", "4", "--sim-steps", "2",
+                          "--env-steps", "2", "--train-iterations", "1", "--device", "cpu", "--out", str(out),
+                          "train.num_steps_per_env=4"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-2000:]
+    rows = json.loads(out.read_text())
+    assert len(rows) == 1 and rows[0]["num_envs"] == 4 and rows[0]["backend"] == "mujoco"
+    for key in ("device", "sim_steps_per_s", "env_steps_per_s", "train_steps_per_s", "gpu_mem_gb", "versions"):
+        assert key in rows[0]
+    assert rows[0]["train_overrides"] == {"num_steps_per_env": "4"}
+    assert "| device |" in out.with_suffix(".md").read_text()
