@@ -193,7 +193,8 @@ class ConfinedEnv(VecEnv):
         return self._obs, rewards, dones, extras
 
     # ------------------------------------------------------------------ internals
-    def _update_state(self) -> None:
+    def _update_state(self, with_contacts: bool = True) -> None:
+        """Read the simulation; ``with_contacts=False`` after a reset, which leaves contacts as they were."""
         sim, f32 = self.sim, torch.float32  # the MuJoCo C backend holds float64: one cast here
         self.trunk_pos = sim.trunk_pos.to(f32)
         self.trunk_quat = sim.trunk_quat.to(f32)
@@ -208,7 +209,8 @@ class ConfinedEnv(VecEnv):
         self.joint_acc = (self.joint_vel - self._last_joint_vel) / self.dt
         self._last_joint_vel = self.joint_vel.clone()
         self.torques = sim.actuator_force.to(f32)
-        self.contacts = sim.contact_flags()
+        if with_contacts:
+            self.contacts = sim.contact_flags()
 
     def _update_commands(self) -> None:
         cm = self.command_manager
@@ -244,7 +246,7 @@ class ConfinedEnv(VecEnv):
         self.episode_length_buf = torch.where(mask, torch.zeros_like(self.episode_length_buf), self.episode_length_buf)
         for hook in self.reset_hooks:
             hook(self, mask)
-        self._update_state()
+        self._update_state(with_contacts=False)
         self.command_manager.reset(self, mask)
 
     def _episode_log(self, done: torch.Tensor, fell: torch.Tensor, nan: torch.Tensor) -> dict[str, torch.Tensor]:
