@@ -111,6 +111,8 @@ def coerce(value: Any, tp: Any, key: str) -> Any:
         if dataclasses.is_dataclass(tp):
             if isinstance(value, tp):
                 return value
+            if isinstance(value, str) and value.strip().startswith("{"):
+                value = json.loads(value)
             if isinstance(value, dict):
                 return from_dict(tp, value, key + ".")
             raise ValueError

@@ -12,6 +12,7 @@ each timed block. Prints a table and writes JSON rows with the device name and v
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import platform
@@ -55,6 +56,13 @@ def versions() -> dict[str, str]:
     return out
 
 
+def _device_used_gb(device: torch.device) -> float:
+    if device.type != "cuda":
+        return 0.0
+    free, total = torch.cuda.mem_get_info(device)
+    return (total - free) / 2**30
+
+
 def _timed(fn, steps: int, device: torch.device) -> float:
     _sync(device)
     start = time.perf_counter()
@@ -70,6 +78,7 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
 
     from dexloco import registry
 
+    used_before = _device_used_gb(torch.device(device))
     env = registry.make_env(task, num_envs, device,
                             overrides={"terrain.levels": json.dumps({level: 1.0}), **(env_overrides or {})})
     base = env.unwrapped
@@ -103,7 +112,9 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         "env_steps_per_s": round(env_steps * num_envs / env_time, 1),
         "train_steps_per_s": round(train_steps / train_time, 1),
         "planner_share_of_env_step": round(planner_time / env_time, 4),
-        "gpu_mem_gb": round(torch.cuda.max_memory_allocated(dev) / 2**30, 3) if dev.type == "cuda" else None,
+        # Warp allocates outside torch's caching allocator: count the device's used memory instead
+        "gpu_mem_gb": round(_device_used_gb(dev) - used_before, 3) if dev.type == "cuda" else None,
+        "torch_peak_mem_gb": round(torch.cuda.max_memory_allocated(dev) / 2**30, 3) if dev.type == "cuda" else None,
         "solver_iterations": int(sim.mj_model.opt.iterations), "decimation": sim.decimation,
         "train_overrides": train_overrides or {}, "env_overrides": env_overrides or {},
         "torch_threads": torch.get_num_threads(),
@@ -143,21 +154,23 @@ def main(argv: list[str] | None = None) -> int:
         if not sep:
             parser.error(f"overrides are key=value, got {word!r}")
         (train_over if key.startswith("train.") else env_over)[key.removeprefix("train.")] = value
-    rows = []
+    out = Path(args.out) if args.out else None
+    earlier = json.loads(out.read_text()) if (out and args.append and out.exists()) else []
+    rows: list[dict] = []
+    start = time.perf_counter()
     for k, n in enumerate(args.num_envs):
-        print(f"[{k + 1}/{len(args.num_envs)}] {n} envs on {args.device} ...", file=sys.stderr, flush=True)
+        print(f"[{k + 1}/{len(args.num_envs)}] {n} envs on {args.device} ({time.perf_counter() - start:.0f} s so far) ...",
+              file=sys.stderr, flush=True)
         rows.append(measure(args.task, n, args.device, args.sim_steps, args.env_steps, args.train_iterations,
                             train_overrides=train_over, env_overrides=env_over))
-    table = markdown(rows)
-    print(table)
-    if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        if args.append and out.exists():
-            rows = json.loads(out.read_text()) + rows
-            table = markdown(rows)
-        out.write_text(json.dumps(rows, indent=2) + "\n")
-        out.with_suffix(".md").write_text(table)
+        print(markdown(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
+        gc.collect()
+        if out:  # after every size, so that a run cut short keeps what it measured
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(earlier + rows, indent=2) + "\n")
+            out.with_suffix(".md").write_text(markdown(earlier + rows))
+    print(markdown(rows))
+    if out:
         print(f"wrote {out} and {out.with_suffix('.md')}")
     return 0
 

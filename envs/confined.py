@@ -32,6 +32,8 @@ from envs.tunnel import build_batched_sim
 from planners.reactive import ReactivePlanner
 from rewards.manager import RewardManager
 
+_FOOT_COLUMNS = [robot.CONTACT_PARTS.index(f) for f in robot.FEET]
+
 # Model fields that managers may write per world (domain randomisation).
 RANDOMISABLE_FIELDS = ("body_mass", "geom_friction", "geom_solref", "actuator_gainprm", "actuator_biasprm")
 
@@ -84,7 +86,8 @@ class ConfinedEnv(VecEnv):
     ``base_lin_vel``/``base_ang_vel`` (body frame), ``projected_gravity``, ``joint_pos``,
     ``joint_pos_measured`` (with calibration offsets), ``joint_vel``, ``joint_acc``, ``torques``,
     ``contacts`` (N, 17) over ``robot.CONTACT_PARTS``, ``actions``/``last_actions``, ``commands``,
-    ``target_body_xy``, ``target_reached``, ``success``, ``fell``.
+    ``target_body_xy``, ``target_reached``, ``success``, ``fell``, and the gait's
+    ``feet_air_time`` / ``feet_touchdown`` / ``feet_touchdown_air_time`` (N, 4) over ``robot.FEET``.
     """
 
     def __init__(self, cfg, device: str = "cpu", terrain: T.Terrain | None = None) -> None:
@@ -129,6 +132,9 @@ class ConfinedEnv(VecEnv):
         self.actions = torch.zeros(n, 12, device=dev)
         self.last_actions = torch.zeros(n, 12, device=dev)
         self._last_joint_vel = torch.zeros(n, 12, device=dev)
+        self.feet_air_time = torch.zeros(n, 4, device=dev)  # s since each foot left the ground
+        self.feet_touchdown = torch.zeros(n, 4, dtype=torch.bool, device=dev)  # landed this step
+        self.feet_touchdown_air_time = torch.zeros(n, 4, device=dev)  # the flight that just ended, else 0
         self.success = torch.zeros(n, dtype=torch.bool, device=dev)
         self.fell = torch.zeros(n, dtype=torch.bool, device=dev)
         self._episode_return = torch.zeros(n, device=dev)
@@ -211,6 +217,14 @@ class ConfinedEnv(VecEnv):
         self.torques = sim.actuator_force.to(f32)
         if with_contacts:
             self.contacts = sim.contact_flags()
+            self._update_feet()
+
+    def _update_feet(self) -> None:
+        on_ground = self.contacts[:, _FOOT_COLUMNS]
+        air = self.feet_air_time + self.dt
+        self.feet_touchdown = on_ground & (self.feet_air_time > 0)
+        self.feet_touchdown_air_time = torch.where(self.feet_touchdown, air, torch.zeros_like(air))
+        self.feet_air_time = torch.where(on_ground, torch.zeros_like(air), air)
 
     def _update_commands(self) -> None:
         cm = self.command_manager
@@ -243,6 +257,7 @@ class ConfinedEnv(VecEnv):
         self.actions = torch.where(m1, torch.zeros_like(self.actions), self.actions)
         self.last_actions = torch.where(m1, torch.zeros_like(self.last_actions), self.last_actions)
         self._last_joint_vel = torch.where(m1, torch.zeros_like(self._last_joint_vel), self._last_joint_vel)
+        self.feet_air_time = torch.where(m1, torch.zeros_like(self.feet_air_time), self.feet_air_time)
         self.episode_length_buf = torch.where(mask, torch.zeros_like(self.episode_length_buf), self.episode_length_buf)
         for hook in self.reset_hooks:
             hook(self, mask)

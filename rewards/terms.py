@@ -5,7 +5,8 @@ by the policy period come from the task config (``cfg.rewards``). Terms read onl
 public state (see :class:`envs.confined.ConfinedEnv`): ``base_lin_vel`` and ``base_ang_vel``
 (body frame), ``fell``, ``joint_acc``, ``torques``, ``contacts``, ``actions`` / ``last_actions``,
 ``target_body_xy`` (where the robot is sent, body frame), ``target_reached``, ``commands``,
-``trunk_height``, ``trunk_roll``, ``trunk_pitch``, ``joint_pos`` and ``soft_joint_limits``.
+``trunk_height``, ``trunk_roll``, ``trunk_pitch``, ``joint_pos``, ``soft_joint_limits`` and the
+feet's ``feet_touchdown`` / ``feet_touchdown_air_time``.
 """
 
 from __future__ import annotations
@@ -59,6 +60,27 @@ def exploration(env) -> torch.Tensor:
     v = env.base_lin_vel[:, :2]
     r = env.target_body_xy
     return (v * r).sum(1) / (v.norm(dim=1) * r.norm(dim=1)).clamp(min=1e-6)
+
+
+@term
+def target_speed(env, max_speed: float = 0.5) -> torch.Tensor:
+    """min(v · r̂, v_max) / v_max: body speed towards the target, capped (not in the paper).
+
+    Unlike ``exploration`` it grows with speed, so walking beats shuffling; the cap keeps
+    rushing into obstacles from paying.
+    """
+    r = env.target_body_xy
+    towards = (env.base_lin_vel[:, :2] * r).sum(1) / r.norm(dim=1).clamp(min=1e-6)
+    return towards.clamp(max=max_speed) / max_speed
+
+
+@term
+def feet_air_time(env, target_s: float = 0.25, min_target_distance: float = 0.1) -> torch.Tensor:
+    """Σ_feet (t_air − t_target) at each touchdown, while the target is farther than
+    ``min_target_distance`` (legged_gym's stepping bonus; not in the paper): short shuffles cost,
+    real steps pay."""
+    moving = env.target_body_xy.norm(dim=1) > min_target_distance
+    return ((env.feet_touchdown_air_time - target_s) * env.feet_touchdown).sum(1) * moving
 
 
 @term

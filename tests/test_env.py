@@ -204,6 +204,14 @@ def test_reward_terms_by_hand():
     assert terms.fell(env).tolist() == [0.0, 1.0]
     assert terms.stalling(env, min_speed=0.1).tolist() == [0.0, 1.0]
     assert terms.exploration(env).tolist() == approx([0.6, 0.0])
+    assert terms.target_speed(env, max_speed=0.5).tolist() == approx([0.6, 0.0])
+    assert terms.target_speed(env, max_speed=0.2).tolist() == approx([1.0, 0.0])  # capped
+    # env 0: one foot lands after 0.4 s, another after 0.1 s; env 1 lands too but its target is near
+    env.feet_touchdown = torch.tensor([[True, True, False, False], [True, False, False, False]])
+    env.feet_touchdown_air_time = torch.tensor([[0.4, 0.1, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0]])
+    env.target_body_xy = torch.tensor([[1.0, 0.0], [0.05, 0.0]])
+    assert terms.feet_air_time(env, target_s=0.25, min_target_distance=0.1).tolist() == approx([0.0, 0.0])
+    assert terms.feet_air_time(env, target_s=0.2, min_target_distance=0.01).tolist() == approx([0.1, 0.3])
     assert terms.joint_acc(env).tolist() == approx([48.0, 48.0])
     assert terms.torque(env).tolist() == approx([108.0, 108.0])
     assert terms.collision(env).tolist() == [3.0, 0.0]
@@ -241,6 +249,10 @@ def test_config_overrides_are_strict():
         apply_overrides(cfg, {"sim.nconmax": "lots"})
     with pytest.raises(ConfigError, match="rewards.colision"):
         apply_overrides(cfg, {"rewards.colision.weight": 1})
+    added = apply_overrides(cfg, {"rewards.progress": '{"func": "target_speed", "weight": 1, "params": {"max_speed": 0.4}}'})
+    assert added.rewards["progress"].func == "target_speed" and added.rewards["progress"].params == {"max_speed": 0.4}
+    with pytest.raises(ConfigError, match="rewards.progress.fnc"):
+        apply_overrides(cfg, {"rewards.progress": '{"fnc": "target_speed", "weight": 1}'})
     back = from_dict(ConfinedEnvCfg, to_dict(out))
     assert back == out
 
@@ -286,3 +298,23 @@ def test_local_goals_are_paid_then_replaced():
     ahead = cm.local_pose[:, 0] - base.trunk_pos[:, 0]
     assert (ahead > 0).all(), "a reached local goal is replaced by one further on"
     assert (cm.goal_age <= cm.max_age).all()
+
+
+def test_feet_air_time_counts_flight_and_landing(hier_env):
+    base = hier_env.unwrapped
+    q = base.sim.qpos.clone()
+    q[0, 2] = 0.40  # feet ~0.1 m above the floor, trunk clear of the 0.5 m ceiling
+    base.sim.qpos[:] = q
+    base.sim.qvel[:] = 0.0
+    hier_env.step(torch.zeros(8, 12))
+    first = base.feet_air_time[0].clone()
+    assert (first > 0).all()
+    for _ in range(2):
+        hier_env.step(torch.zeros(8, 12))
+    assert base.feet_air_time[0].tolist() == pytest.approx((first + 2 * base.dt).tolist())
+    landed = torch.zeros(4)
+    for _ in range(30):
+        hier_env.step(torch.zeros(8, 12))
+        landed = torch.maximum(landed, base.feet_touchdown_air_time[0])
+    assert (landed >= 3 * base.dt).all(), "every foot's touchdown reports its whole flight"
+    assert (base.feet_air_time[0] == 0).any()
