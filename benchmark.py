@@ -10,7 +10,7 @@ evaluates on your own terrains instead: a ``.npz`` with ``pyramids`` (E, 24, 6) 
 (x, y, z, l, w, h) per slot, ``mask`` (E, 24) bool and ``level`` (E,) names (see
 ``envs.terrain.Terrain.save``); every terrain runs ``trials`` times and results are grouped by
 level name. Besides success, collisions and time to goal, each level reports the mean progress
-(furthest trunk x beyond the start, m) of all its trials. Writes JSON and Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and
+(furthest trunk x beyond the start, capped at the goal's x, m) of all its trials. Writes JSON and Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and
 a bar chart PNG beside them; with several checkpoints the tables stand side by side. The env
 steps a run needed to converge are read from the progress.csv beside each checkpoint.
 """
@@ -66,13 +66,14 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
     success = torch.zeros(n, dtype=torch.bool, device=dev)
     collisions = torch.zeros(n, device=dev)
     duration = torch.zeros(n, device=dev)
-    start_x = float(cases.start_xy[0])
+    start_x, goal_x = float(cases.start_xy[0]), float(cases.goal_xy[0])
     furthest = torch.full((n,), start_x, device=dev)
     obs = env.get_observations()
     with torch.inference_mode():
         for t in range(base.max_episode_length + 1):
             active = ~finished
-            furthest = torch.where(active, torch.maximum(furthest, base.trunk_pos[:, 0]), furthest)
+            # capped: a robot that misses the goal circle and runs on out of the tunnel gets no more
+            furthest = torch.where(active, torch.maximum(furthest, base.trunk_pos[:, 0].clamp(max=goal_x)), furthest)
             obs, _, dones, _ = env.step(policy(obs))
             collisions += active * base.contacts[:, _COLLISION_COLUMNS].sum(1)
             newly = dones & active

@@ -7,11 +7,20 @@ from dexloco.registry import register
 from envs.confined import ConfinedEnv
 
 
+def _gait_terms() -> dict[str, RewardTermCfg]:
+    """Not in the paper (docs/experiments.md, runs 6-8): without a stepping bonus our policies
+    shuffled with all four feet on the ground. Weight 0 gives the paper's reward set back."""
+    return {"air_time": RewardTermCfg("feet_air_time", 0.5, scale_by_dt=False)}  # per touchdown (an event)
+
+
 def _goal_terms() -> dict[str, RewardTermCfg]:
     return {
         "goal": RewardTermCfg("goal_reached", 1.0, scale_by_dt=False),  # +1 per goal reached (an event)
         "stalling": RewardTermCfg("stalling", -1.0, {"min_speed": 0.1}),
         "exploration": RewardTermCfg("exploration", 1.0),
+        # not in the paper: the cosine above pays a crawl as much as a walk (runs 5-6)
+        "progress": RewardTermCfg("target_speed", 1.0, {"max_speed": 0.5}),
+        **_gait_terms(),
         **default_penalties(),
     }
 
@@ -31,6 +40,13 @@ def hier_env_cfg() -> ConfinedEnvCfg:
     return cfg
 
 
+def _train_cfg_defaults(cfg: TrainCfg) -> TrainCfg:
+    # entropy 0.01 let the policy std grow to 2.1 and the deterministic policy stood still (run 4)
+    cfg.algorithm.entropy_coef = 0.002
+    cfg.init_std = 0.5
+    return cfg
+
+
 def param_env_cfg() -> ConfinedEnvCfg:
     """Parameterised motor skills: track (v_x, v_y, ω_z, h, roll, pitch) derived from the planner."""
     cfg = ConfinedEnvCfg(rewards={
@@ -39,6 +55,7 @@ def param_env_cfg() -> ConfinedEnvCfg:
         "pose_height": RewardTermCfg("pose_height", -30.0),
         "pose_roll": RewardTermCfg("pose_roll", -1.0),
         "pose_pitch": RewardTermCfg("pose_pitch", -1.0),
+        **_gait_terms(),
         **default_penalties(),
     })
     cfg.commands.mode = "skills"
@@ -47,7 +64,7 @@ def param_env_cfg() -> ConfinedEnvCfg:
 
 def _train_cfg(name: str, iterations: int):
     def make() -> TrainCfg:
-        return TrainCfg(experiment_name=name, max_iterations=iterations)
+        return _train_cfg_defaults(TrainCfg(experiment_name=name, max_iterations=iterations))
     return make
 
 

@@ -16,13 +16,17 @@ from dexloco.rotations import rotate_xy, wrap_angle
 from planners.reactive import ReactivePlanner
 
 MODES = {"global": 2, "local": 2, "skills": 6}
+FRAMES = ("body", "goal")
 
 
 class Commands:
     def __init__(self, cfg, planner_cfg, env, planner: ReactivePlanner) -> None:
         if cfg.mode not in MODES:
             raise ValueError(f"commands.mode must be one of {', '.join(MODES)}, got {cfg.mode!r}")
+        if planner_cfg.frame not in FRAMES:
+            raise ValueError(f"planner.frame must be one of {', '.join(FRAMES)}, got {planner_cfg.frame!r}")
         self.cfg = cfg
+        self.frame = planner_cfg.frame
         self.planner = planner
         n, dev = env.num_envs, env.device
         self.num_commands = MODES[cfg.mode]
@@ -43,11 +47,20 @@ class Commands:
     def uses_planner(self) -> bool:
         return self.cfg.mode != "global"
 
+    def frame_yaw(self, trunk_xy: torch.Tensor, trunk_yaw: torch.Tensor, goal_xy: torch.Tensor) -> torch.Tensor:
+        """Heading of the frame the candidates are laid out in: the robot's (the paper), or the
+        direction to the final goal, so that a robot turned away is led back rather than onwards."""
+        if self.frame == "body":
+            return trunk_yaw
+        to_goal = goal_xy - trunk_xy
+        return torch.atan2(to_goal[:, 1], to_goal[:, 0])
+
     def reset(self, env, mask: torch.Tensor) -> None:
-        """Local goal straight ahead of the fresh pose; the staggered replan refines it."""
-        ahead = rotate_xy(self._ahead.expand(env.num_envs, 1, 2), env.trunk_yaw)[:, 0] + env.trunk_pos[:, :2]
+        """Local goal straight ahead (in the planner's frame) of the fresh pose; the staggered replan refines it."""
+        yaw = self.frame_yaw(env.trunk_pos[:, :2], env.trunk_yaw, self.goal_xy)
+        ahead = rotate_xy(self._ahead.expand(env.num_envs, 1, 2), yaw)[:, 0] + env.trunk_pos[:, :2]
         pose = torch.cat([ahead, torch.full_like(ahead[:, :1], self._default_h), torch.zeros_like(ahead),
-                          env.trunk_yaw[:, None]], dim=1)
+                          yaw[:, None]], dim=1)
         self.local_pose = torch.where(mask[:, None], pose, self.local_pose)
         self.local_rewarded &= ~mask
         self.plan_valid |= mask
@@ -64,8 +77,8 @@ class Commands:
         return near | (self.goal_age >= self.max_age)
 
     def _replan(self, env, ids: torch.Tensor, force: bool = False) -> None:
-        pose, valid = self.planner.plan(env.terrain_ids[ids], env.trunk_pos[ids, :2], env.trunk_yaw[ids],
-                                        self.goal_xy[ids])
+        xy, goal = env.trunk_pos[ids, :2], self.goal_xy[ids]
+        pose, valid = self.planner.plan(env.terrain_ids[ids], xy, self.frame_yaw(xy, env.trunk_yaw[ids], goal), goal)
         take = torch.ones_like(valid) if force else self.due(env)[ids]
         self.local_pose[ids] = torch.where(take[:, None], pose, self.local_pose[ids])
         self.plan_valid[ids] = torch.where(take, valid, self.plan_valid[ids])

@@ -1,7 +1,8 @@
 """The reactive sampling-based pose planner of the hierarchical approach, batched in torch.
 
-A fixed set of candidate torso poses (x, y, h, roll, pitch, yaw) is laid out in the robot's
-yaw-aligned frame (x, y, yaw relative to the robot; h, roll, pitch absolute). A candidate is
+A fixed set of candidate torso poses (x, y, h, roll, pitch, yaw) is laid out in a yaw-aligned
+frame — the robot's own, as in the paper, or one facing the goal (``planner.frame``) — with x, y,
+yaw relative to that frame and h, roll, pitch absolute. A candidate is
 *valid* when the torso box at that pose clears the terrain: at every sample point of its
 footprint the floor lies below the box's bottom face and the ceiling above its top face. Among
 valid candidates the planner picks the one whose position is closest to the global goal plus a
@@ -116,7 +117,8 @@ class ReactivePlanner:
         """Best pose per environment.
 
         Args:
-            env_ids: (K,) terrain indices; trunk_xy (K, 2), trunk_yaw (K,): the robot now;
+            env_ids: (K,) terrain indices; trunk_xy (K, 2): the robot now; trunk_yaw (K,): the heading
+                of the candidates' frame (the robot's own, or the goal direction: ``planner.frame``);
             goal_xy: (K, 2) the global goal, world frame.
 
         Returns:
@@ -134,6 +136,10 @@ class ReactivePlanner:
         best = key.argmin(dim=1)
         chosen = self.candidates[best]
         rows = torch.arange(len(env_ids), device=self.device)
-        pose = torch.stack([cand_xy[rows, best, 0], cand_xy[rows, best, 1], chosen[:, 2], chosen[:, 3], chosen[:, 4],
+        xy = cand_xy[rows, best]
+        # candidates all lie ``x`` ahead: near the goal they would overshoot it, so aim at the goal itself
+        near_goal = (goal_xy - trunk_xy).norm(dim=1) < self.cfg.goal_capture_distance
+        xy = torch.where(near_goal[:, None], goal_xy, xy)
+        pose = torch.stack([xy[:, 0], xy[:, 1], chosen[:, 2], chosen[:, 3], chosen[:, 4],
                             wrap_angle(trunk_yaw + chosen[:, 5])], -1)
         return pose, any_valid

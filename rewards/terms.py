@@ -75,12 +75,16 @@ def target_speed(env, max_speed: float = 0.5) -> torch.Tensor:
 
 
 @term
-def feet_air_time(env, target_s: float = 0.25, min_target_distance: float = 0.1) -> torch.Tensor:
-    """Σ_feet (t_air − t_target) at each touchdown, while the target is farther than
-    ``min_target_distance`` (legged_gym's stepping bonus; not in the paper): short shuffles cost,
-    real steps pay."""
+def feet_air_time(env, min_s: float = 0.1, max_s: float = 0.4, min_target_distance: float = 0.1) -> torch.Tensor:
+    """Σ_feet clip(t_air − t_min, 0, t_max − t_min) at each touchdown, while the target is farther
+    than ``min_target_distance`` (a stepping bonus after legged_gym's; not in the paper).
+
+    Positive only: a per-touchdown cost for short flights (legged_gym's ``t_air − 0.5``) made
+    our policies keep their feet planted rather than step (docs/experiments.md, run 7).
+    """
     moving = env.target_body_xy.norm(dim=1) > min_target_distance
-    return ((env.feet_touchdown_air_time - target_s) * env.feet_touchdown).sum(1) * moving
+    paid = (env.feet_touchdown_air_time - min_s).clamp(0.0, max_s - min_s) * env.feet_touchdown
+    return paid.sum(1) * moving
 
 
 @term

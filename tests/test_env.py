@@ -141,6 +141,12 @@ def test_planner_open_tunnel_goes_straight():
     assert valid.all()
     assert pose[0, :2].tolist() == pytest.approx([-0.5, 0.0], abs=1e-5)
     assert pose[0, 3:].abs().max() < 1e-6, "no needless tilt or turn"
+    # 0.4 m from the goal (closer than the candidates' 0.5 m reach), the goal itself is the target
+    pose, _ = planner.plan(torch.tensor([0]), torch.tensor([[1.35, 0.1]]), torch.tensor([0.0]), torch.tensor([[1.75, 0.0]]))
+    assert pose[0, :2].tolist() == pytest.approx([1.75, 0.0])
+    paper = ReactivePlanner(PlannerCfg(goal_capture_distance=0.0), terrain, "cpu")
+    pose, _ = paper.plan(torch.tensor([0]), torch.tensor([[1.35, 0.1]]), torch.tensor([0.0]), torch.tensor([[1.75, 0.0]]))
+    assert pose[0, 0] == pytest.approx(1.85, abs=1e-5), "capture off: the 0.5 m candidates overshoot"
 
 
 def test_planner_avoids_floor_block():
@@ -210,8 +216,8 @@ def test_reward_terms_by_hand():
     env.feet_touchdown = torch.tensor([[True, True, False, False], [True, False, False, False]])
     env.feet_touchdown_air_time = torch.tensor([[0.4, 0.1, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0]])
     env.target_body_xy = torch.tensor([[1.0, 0.0], [0.05, 0.0]])
-    assert terms.feet_air_time(env, target_s=0.25, min_target_distance=0.1).tolist() == approx([0.0, 0.0])
-    assert terms.feet_air_time(env, target_s=0.2, min_target_distance=0.01).tolist() == approx([0.1, 0.3])
+    assert terms.feet_air_time(env, min_s=0.1, max_s=0.4, min_target_distance=0.1).tolist() == approx([0.3, 0.0])
+    assert terms.feet_air_time(env, min_s=0.05, max_s=0.3, min_target_distance=0.01).tolist() == approx([0.3, 0.25])
     assert terms.joint_acc(env).tolist() == approx([48.0, 48.0])
     assert terms.torque(env).tolist() == approx([108.0, 108.0])
     assert terms.collision(env).tolist() == [3.0, 0.0]
@@ -318,3 +324,25 @@ def test_feet_air_time_counts_flight_and_landing(hier_env):
         landed = torch.maximum(landed, base.feet_touchdown_air_time[0])
     assert (landed >= 3 * base.dt).all(), "every foot's touchdown reports its whole flight"
     assert (base.feet_air_time[0] == 0).any()
+
+
+@pytest.mark.parametrize("frame, expected_xy", [("body", (-1.30, -0.5)), ("goal", (-1.25, 0.0))])
+def test_planner_frame_body_or_goal(frame, expected_xy):
+    """A robot turned to face the wall: body-frame candidates (all 0.5 m ahead of it) lead it on
+    towards the wall, at best 42° off; goal-frame ones straight down the tunnel."""
+    terrain = one_pyramid_terrain([(0, [1.5, 0.8, 0.0, 0.2, 0.2, 0.2])], 1)
+    env = registry.make_env("confined_hier", 1, "cpu", terrain=terrain,
+                            **{"planner.frame": frame, "reset.start_xy_noise": 0.0, "reset.yaw_noise": 0.0,
+                               "domain_rand.enabled": False})
+    base = env.unwrapped
+    base.sim.qpos[0, 3:7] = torch.tensor([math.cos(-math.pi / 4), 0.0, 0.0, math.sin(-math.pi / 4)],
+                                         dtype=base.sim.qpos.dtype)  # yaw −90°: facing −y
+    base.sim.forward()
+    base._update_state()
+    base.command_manager.replan_all(base)
+    assert base.command_manager.local_pose[0, :2].tolist() == pytest.approx(expected_xy, abs=1e-4)
+
+
+def test_planner_frame_is_checked():
+    with pytest.raises(ValueError, match="planner.frame must be one of body, goal"):
+        registry.make_env("confined_hier", 1, "cpu", **{"planner.frame": "world"})
