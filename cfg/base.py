@@ -74,8 +74,8 @@ class PlannerCfg:
     replan_period_s: float = 0.2  # each env's planner slot comes round this often
     reach_distance: float = 0.3  # the local goal counts as reached (and is replaced) within this distance (authors)
     max_goal_age_s: float = 1.0  # a local goal not reached by then is replanned anyway
-    # nearer than this to the final goal, the local goal is the final goal (0: never; the paper
-    # is silent, and the 0.5 m candidates alone made our policies run past the goal circle)
+    # nearer than this to the final goal, the local goal is the final goal (0: never, as the paper
+    # reads): candidates 0.5 m ahead overshoot a nearer goal. Run 8b's policy scored the same either way.
     goal_capture_distance: float = 0.5
     # body: candidates laid out along the robot's heading (the paper); goal: along the direction
     # to the final goal, so a robot that has turned away is sent back towards it
