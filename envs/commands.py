@@ -71,10 +71,12 @@ class Commands:
         ids = torch.arange(env.num_envs, device=env.device)
         self._replan(env, ids, force=True)
 
+    def near_local_goal(self, env) -> torch.Tensor:
+        return (self.local_pose[:, :2] - env.trunk_pos[:, :2]).norm(dim=1) < self.reach_distance
+
     def due(self, env) -> torch.Tensor:
         """Envs whose local goal should be replaced: reached, or too old."""
-        near = (self.local_pose[:, :2] - env.trunk_pos[:, :2]).norm(dim=1) < self.reach_distance
-        return near | (self.goal_age >= self.max_age)
+        return self.near_local_goal(env) | (self.goal_age >= self.max_age)
 
     def _replan(self, env, ids: torch.Tensor, force: bool = False) -> None:
         xy, goal = env.trunk_pos[ids, :2], self.goal_xy[ids]
@@ -103,7 +105,7 @@ class Commands:
         """Event flags: the global goal (terminal), or a local goal reached for the first time."""
         if self.cfg.mode == "global":
             return success
-        near = (self.local_pose[:, :2] - env.trunk_pos[:, :2]).norm(dim=1) < self.reach_distance
+        near = self.near_local_goal(env)
         first = near & ~self.local_rewarded
         self.local_rewarded |= near
         return first | success
