@@ -27,15 +27,15 @@ import numpy as np
 import torch
 
 from cfg.base import EVAL_SEED_OFFSET
-from dexloco import registry, robot
+from dexloco import registry
 from dexloco.cli import (UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
                          make_policy, parse_int, parse_kv, pick_device, run_main, split_overrides)
 from dexloco.metrics import PAPER, convergence_steps, read_progress
 from dexloco.throughput import device_name
 from envs import terrain as T
+from rewards import terms
 
 OWNED = {"checkpoint", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "out"}
-_COLLISION_COLUMNS = [robot.CONTACT_PARTS.index(p) for p in robot.COLLISION_PARTS]
 
 
 def evaluation_terrain(envs_per_level: int, seed: int, file: str | None, levels: list[str]) -> T.Terrain:
@@ -75,7 +75,7 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
             # capped: a robot that misses the goal circle and runs on out of the tunnel gets no more
             furthest = torch.where(active, torch.maximum(furthest, base.trunk_pos[:, 0].clamp(max=goal_x)), furthest)
             obs, _, dones, _ = env.step(policy(obs))
-            collisions += active * base.contacts[:, _COLLISION_COLUMNS].sum(1)
+            collisions += active * terms.collision(base)  # the reward's own count
             newly = dones & active
             success |= newly & base.success
             duration = torch.where(newly, torch.full_like(duration, (t + 1) * base.dt), duration)
