@@ -30,6 +30,7 @@ from dexloco.cli import (UsageError, atomic_write_json, eval_env_cfg, load_check
                          parse_kv, pick_device, run_main, split_overrides)
 from dexloco.config import to_dict
 from envs import terrain as T
+from rewards import terms
 
 OWNED = {"checkpoint", "num_envs", "level", "seed", "steps", "device", "out", "video", "export"}
 
@@ -106,7 +107,7 @@ def main(argv: list[str]) -> int:
             lp = base.command_manager.local_pose[0].cpu().numpy()
             local_goal.append([lp[0], lp[1], lp[2]])
             obs, _, dones, _ = env.step(policy(obs))
-            collisions.append(int(base.contacts[0, [robot.CONTACT_PARTS.index(p) for p in robot.COLLISION_PARTS]].sum()))
+            collisions.append(int(terms.collision(base)[0]))  # the reward's own count
             if dones[0]:
                 done0, success0 = True, bool(base.success[0])
                 break

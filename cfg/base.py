@@ -77,9 +77,10 @@ class PlannerCfg:
     # nearer than this to the final goal, the local goal is the final goal (0: never, as the paper
     # reads): candidates 0.5 m ahead overshoot a nearer goal. Run 8b's policy scored the same either way.
     goal_capture_distance: float = 0.5
-    # body: candidates laid out along the robot's heading (the paper); goal: along the direction
-    # to the final goal, so a robot that has turned away is sent back towards it
-    frame: str = "body"
+    # goal: candidates laid out along the direction to the final goal, so a robot that has turned
+    # away is sent back towards it (run 9: 61 % easy on CPU, against 4 % for run 8 at the same
+    # budget); body: along the robot's heading, as the paper reads
+    frame: str = "goal"
 
 
 @dataclass

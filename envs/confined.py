@@ -32,7 +32,7 @@ from envs.tunnel import build_batched_sim
 from planners.reactive import ReactivePlanner
 from rewards.manager import RewardManager
 
-_FOOT_COLUMNS = [robot.CONTACT_PARTS.index(f) for f in robot.FEET]
+_FOOT_COLUMNS = robot.part_columns(robot.FEET)
 
 # Model fields that managers may write per world (domain randomisation).
 RANDOMISABLE_FIELDS = ("body_mass", "geom_friction", "geom_solref", "actuator_gainprm", "actuator_biasprm")

@@ -18,7 +18,7 @@ import torch
 from dexloco import robot
 
 REWARD_TERMS: dict[str, Callable[..., torch.Tensor]] = {}
-_COLLISION_COLUMNS = [robot.CONTACT_PARTS.index(p) for p in robot.COLLISION_PARTS]
+_COLLISION_COLUMNS = robot.part_columns(robot.COLLISION_PARTS)
 
 
 def term(fn: Callable[..., torch.Tensor] | None = None, *, paid_on_divergence: bool = False):
