@@ -169,3 +169,16 @@ def test_throughput_benchmark_runs_on_cpu(tmp_path):
         assert key in rows[0]
     assert rows[0]["train_overrides"] == {"num_steps_per_env": "4"}
     assert "| device |" in out.with_suffix(".md").read_text()
+
+
+def test_shipped_hierarchical_policy_walks_on_cpu(tmp_path):
+    """pretrained/confined_hier replays with play.py on a CPU machine and heads down the tunnel."""
+    checkpoints = sorted((ROOT / "pretrained" / "confined_hier").glob("model_*.pt"))
+    assert checkpoints, "pretrained/confined_hier holds no checkpoint"
+    out = tmp_path / "play"
+    res = run("play.py", f"checkpoint={checkpoints[-1]}", "steps=150", "level=easy", "video=false",
+              "device=cpu", f"out={out}")
+    assert res.returncode == 0, res.stderr[-2000:]
+    trunk = np.load(out / "trajectory.npz")["trunk_pos"]
+    assert trunk[-1, 0] - trunk[0, 0] > 0.5, "a trained policy covers half a metre in 3 s"
+    assert trunk[:, 2].min() > 0.1, "and stays on its feet"
