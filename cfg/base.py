@@ -78,8 +78,8 @@ class PlannerCfg:
     # reads): candidates 0.5 m ahead overshoot a nearer goal. Run 8b's policy scored the same either way.
     goal_capture_distance: float = 0.5
     # goal: candidates laid out along the direction to the final goal, so a robot that has turned
-    # away is sent back towards it (run 9: 61 % easy on CPU, against 4 % for run 8 at the same
-    # budget); body: along the robot's heading, as the paper reads
+    # away is sent back towards it (with the goal capture above, run 9: 61 % easy on CPU, against
+    # 4 % for run 8 at the same budget); body: along the robot's heading, as the paper reads
     frame: str = "goal"
 
 

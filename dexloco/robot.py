@@ -47,6 +47,7 @@ def part_columns(parts: tuple[str, ...]) -> list[int]:
     """Columns of the (N, len(CONTACT_PARTS)) contact flags that hold ``parts``."""
     return [CONTACT_PARTS.index(p) for p in parts]
 
+
 # Robot geoms collide with the scene (contype 1) but not with each other (conaffinity 0).
 ROBOT_CONTYPE, ROBOT_CONAFFINITY = 1, 0
 
