@@ -11,12 +11,19 @@ evaluates on your own terrains instead: a ``.npz`` with ``pyramids`` (E, 24, 6) 
 ``envs.terrain.Terrain.save``); every terrain runs ``trials`` times and results are grouped by
 level name. Besides success, collisions and time to goal, each level reports the mean progress
 (furthest trunk x beyond the start, capped at the goal's x, m) of all its trials. Writes JSON and Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and
-a bar chart PNG beside them; with several checkpoints the tables stand side by side. The env
-steps a run needed to converge are read from the progress.csv beside each checkpoint.
+a bar chart PNG beside them: the paper's three tables (success, collisions, env steps), each of
+ours beside the paper's row. The env steps a run needed to converge are read from the
+progress.csv beside each checkpoint.
+
+    python benchmark.py tables=A.json,B.json,C.json out=PATH.json
+
+merges earlier results (the same trials: same terrains, trials and seed) into one set of tables
+without running anything.
 """
 
 from __future__ import annotations
 
+import json
 import shlex
 import sys
 import time
@@ -30,7 +37,7 @@ from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry
 from dexloco.cli import (UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
                          make_policy, parse_int, parse_kv, pick_device, run_main, split_overrides)
-from dexloco.metrics import PAPER, convergence_steps, read_progress
+from dexloco.metrics import APPROACHES, PAPER, convergence_steps, read_progress
 from dexloco.throughput import device_name
 from envs import terrain as T
 from rewards import terms
@@ -101,30 +108,39 @@ def summarise(trials: dict[str, np.ndarray]) -> dict:
     return out
 
 
-def markdown(results: list[dict]) -> str:
-    levels = list(dict.fromkeys(k for r in results for k in r["levels"]))
-    lines = ["| approach | checkpoint | " + " | ".join(f"{lv} success" for lv in levels) + " | "
-             + " | ".join(f"{lv} collisions" for lv in levels) + " | convergence steps |",
-             "| --- | --- | " + " | ".join("---" for _ in levels * 2) + " | --- |"]
+def _fmt(v: float | None, pct: bool = False) -> str:
+    return "–" if v is None else (f"{100 * v:.1f} %" if pct else f"{v:.1f}")
 
-    def fmt(v, pct=False):
-        return "–" if v is None else (f"{100 * v:.1f} %" if pct else f"{v:.1f}")
+
+def markdown(results: list[dict]) -> str:
+    """The paper's three tables (success, collisions, env steps), each of ours beside the paper's row."""
+    levels = list(dict.fromkeys(k for r in results for k in r["levels"]))
+    head = "| approach | " + " | ".join(levels) + " |\n| --- | " + " | ".join("---" for _ in levels) + " |"
+    success, collisions = [head], [head]
+    steps = ["| approach | env steps to convergence | env steps trained |", "| --- | --- | --- |"]
+
+    def mega(v: float | None) -> str:
+        return "–" if v is None else f"{v / 1e6:.1f} M"
 
     for r in results:
-        lv = r["levels"]
-        conv = r.get("convergence_steps")
-        lines.append(f"| {r['task']} (ours) | {Path(r['checkpoint']).name} | "
-                     + " | ".join(fmt(lv.get(k, {}).get("success_rate"), True) for k in levels) + " | "
-                     + " | ".join(fmt(lv.get(k, {}).get("mean_collisions")) for k in levels)
-                     + f" | {'–' if conv is None else f'{conv / 1e6:.1f} M'} |")
+        name = APPROACHES.get(r["task"], r["task"])
         paper = PAPER.get(r["task"])
         if paper:
             coll = paper["collisions"] or {}
-            lines.append(f"| {r['task']} (paper) | – | " + " | ".join(
-                f"{paper['success'][k]:.1f} %" if k in paper["success"] else "–" for k in levels) + " | "
-                + " | ".join(f"{coll[k]:.1f}" if k in coll else "–" for k in levels)
-                + f" | {paper['convergence_steps'] / 1e6:.0f} M |")
-    return "\n".join(lines) + "\n"
+            success.append(f"| {name} (paper) | " + " | ".join(
+                f"{paper['success'][k]:.1f} %" if k in paper["success"] else "–" for k in levels) + " |")
+            collisions.append(f"| {name} (paper) | " + " | ".join(
+                f"{coll[k]:.1f}" if k in coll else "–" for k in levels) + " |")
+            steps.append(f"| {name} (paper) | {mega(paper['convergence_steps'])} | – |")
+        ours = f"{name} (ours, {Path(r['checkpoint']).name})"
+        lv = r["levels"]
+        success.append(f"| **{ours}** | " + " | ".join(_fmt(lv.get(k, {}).get("success_rate"), True) for k in levels) + " |")
+        collisions.append(f"| **{ours}** | " + " | ".join(_fmt(lv.get(k, {}).get("mean_collisions")) for k in levels) + " |")
+        steps.append(f"| **{ours}** | {mega(r.get('convergence_steps'))} | {mega(r.get('trained_env_steps'))} |")
+    trials = "; ".join(f"{k}: {results[0]['levels'][k]['trials']} trials" for k in results[0]["levels"])
+    return (f"Success rate ({trials})\n\n" + "\n".join(success)
+            + "\n\nMean collision count over successful trials\n\n" + "\n".join(collisions)
+            + "\n\nTraining env steps (convergence: see dexloco.metrics.convergence_steps)\n\n" + "\n".join(steps) + "\n")
 
 
 def bar_chart(results: list[dict], path: Path) -> None:
@@ -136,9 +152,10 @@ def bar_chart(results: list[dict], path: Path) -> None:
     levels = list(dict.fromkeys(k for r in results for k in r["levels"]))
     series = []
     for r in results:
-        series.append((f"{r['task']} (ours)", [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]))
+        name = APPROACHES.get(r["task"], r["task"])
+        series.append((f"{name} (ours)", [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]))
         if r["task"] in PAPER:
-            series.append((f"{r['task']} (paper)", [PAPER[r["task"]]["success"].get(k, 0) for k in levels]))
+            series.append((f"{name} (paper)", [PAPER[r["task"]]["success"].get(k, 0) for k in levels]))
     fig, ax = plt.subplots(figsize=(2 + 2 * len(levels), 4))
     width = 0.8 / len(series)
     for k, (name, values) in enumerate(series):
@@ -152,7 +169,60 @@ def bar_chart(results: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+PROTOCOL = ("envs_per_level", "trials_per_terrain", "seed", "terrain")
+
+
+def load_results(paths: list[str]) -> list[dict]:
+    """The per-checkpoint results of earlier benchmark JSONs; they must share one protocol."""
+    results = []
+    for path in paths:
+        try:
+            data = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"tables: cannot read {path}: {exc}") from None
+        rows = data.get("results", [data]) if isinstance(data, dict) else []
+        if not rows or not all(isinstance(r, dict) and {"task", "checkpoint", "levels", *PROTOCOL} <= set(r) for r in rows):
+            raise UsageError(f"tables: {path} is not a benchmark.py result")
+        results += rows
+    for r in results[1:]:
+        differs = [k for k in PROTOCOL if r[k] != results[0][k]]
+        if differs:
+            raise UsageError(f"tables: {r['checkpoint']} was evaluated with other {', '.join(differs)} than "
+                             f"{results[0]['checkpoint']}; the tables compare only the same trials")
+    return results
+
+
+def write_outputs(results: list[dict], out: Path, command: str) -> None:
+    table = markdown(results)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out, results[0] if len(results) == 1 else {"command": command, "results": results})
+    atomic_write_bytes(out.with_suffix(".md"), table.encode())
+    bar_chart(results, out.with_suffix(".png"))
+    print(table)
+    print(f"wrote {out}, {out.with_suffix('.md')} and {out.with_suffix('.png')}")
+
+
+def output_path(value: str | None) -> Path:
+    out = Path(value or Path("logs") / "benchmark" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S") / "benchmark.json")
+    if out.suffix != ".json":
+        raise UsageError(f"out must name a .json file, got {out}")
+    return out
+
+
 def main(argv: list[str]) -> int:
+    command = "python benchmark.py " + " ".join(shlex.quote(a) for a in argv)
+    if any(w.startswith("tables=") for w in argv):
+        args = parse_kv(argv)
+        extra = sorted(set(args) - {"tables", "out"})
+        if extra:
+            raise UsageError(f"tables= merges earlier results and takes only out=, not {', '.join(extra)}")
+        inputs = [p for p in args["tables"].split(",") if p]
+        results = load_results(inputs)
+        out = output_path(args.get("out"))
+        if any(out.resolve() == Path(p).resolve() for p in inputs):
+            raise UsageError(f"out={out} is one of the tables= inputs; name a new file")
+        write_outputs(results, out, command)
+        return 0
     checkpoints = [w.partition("=")[2] for w in argv if w.startswith("checkpoint=")]
     args = parse_kv([w for w in argv if not w.startswith("checkpoint=")])
     own, env_over, _ = split_overrides(args, OWNED)
@@ -166,11 +236,7 @@ def main(argv: list[str]) -> int:
     loaded = [(path, *load_checkpoint(path)) for path in checkpoints]  # every input checked before any work
     levels = [lv for lv in own.get("levels", ",".join(T.LEVELS)).split(",") if lv]
     terrain = evaluation_terrain(envs_per_level, seed, own.get("terrain"), levels)
-    out = Path(own.get("out") or Path("logs") / "benchmark" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S") /
-               "benchmark.json")
-    if out.suffix != ".json":
-        raise UsageError(f"out must name a .json file, got {out}")
-    command = "python benchmark.py " + " ".join(shlex.quote(a) for a in argv)
+    out = output_path(own.get("out"))
     per_chunk = max(1, batch // trials)
     results = []
     for k, (path, checkpoint, run) in enumerate(loaded):
@@ -195,15 +261,8 @@ def main(argv: list[str]) -> int:
             "trained_env_steps": float(progress[0][-1]) if progress else None,
             "wall_s": round(time.perf_counter() - start, 1),
         })
-    table = markdown(results)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out, results[0] if len(results) == 1 else {"command": command, "results": results})
-    atomic_write_bytes(out.with_suffix(".md"), table.encode())
-    bar_chart(results, out.with_suffix(".png"))
-    print(table)
-    print(f"wrote {out}, {out.with_suffix('.md')} and {out.with_suffix('.png')}")
+    write_outputs(results, out, command)
     return 0
-
 
 if __name__ == "__main__":
     run_main(main)

@@ -13,6 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
+APPROACHES = {"confined_e2e": "end-to-end dexterity", "confined_hier": "hierarchical dexterity",
+              "confined_param": "parameterised motor skills"}
+
 # Xu, Raj, Xiao & Stone (2024): success rate (%) and mean collisions over successful trials.
 PAPER = {
     "confined_e2e": {"success": {"easy": 29.4, "medium": 7.0, "hard": 5.1},

@@ -115,6 +115,24 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
         assert 0.0 <= level["success_rate"] <= 1.0 and level["trials"] == 2
         assert "mean_collisions" in level and "mean_time_s" in level and level["mean_progress_m"] > -1.0
     assert out.with_suffix(".md").is_file() and out.with_suffix(".png").stat().st_size > 5_000
+    md = out.with_suffix(".md").read_text()
+    assert "hierarchical dexterity (paper) | 96.8 % | 51.5 % | 39.4 %" in md and "collision" in md.lower()
+
+    # tables= merges earlier results without running anything, and only results of the same trials
+    other = dict(data, checkpoint="other/model_9.pt")
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    merged = tmp_path / "tables.json"
+    res = run("benchmark.py", f"tables={out},{tmp_path / 'other.json'}", f"out={merged}")
+    assert res.returncode == 0, res.stderr[-2000:]
+    rows = json.loads(merged.read_text())["results"]
+    assert [r["checkpoint"] for r in rows] == [data["checkpoint"], "other/model_9.pt"]
+    assert merged.with_suffix(".md").read_text().count("(ours, model_") == 3 * 2
+    (tmp_path / "other.json").write_text(json.dumps(dict(other, seed=5)))
+    res = run("benchmark.py", f"tables={out},{tmp_path / 'other.json'}", f"out={tmp_path / 'mixed.json'}")
+    assert res.returncode != 0 and "other seed" in res.stderr and not (tmp_path / "mixed.json").exists()
+    res = run("benchmark.py", f"tables={out}", f"out={out}")
+    assert res.returncode != 0 and "one of the tables= inputs" in res.stderr
+    assert json.loads(out.read_text()) == data
 
 
 @pytest.mark.parametrize("script,args,message", [
