@@ -55,6 +55,10 @@ def param_env_cfg() -> ConfinedEnvCfg:
         "pose_height": RewardTermCfg("pose_height", -30.0),
         "pose_roll": RewardTermCfg("pose_roll", -1.0),
         "pose_pitch": RewardTermCfg("pose_pitch", -1.0),
+        # not in the paper's skill reward: without it the policy stood still for 11 M steps, since
+        # standing earns exp(-v_cmd²/σ) = 0.37 of the tracking reward and walking over pyramids
+        # costs collisions (docs/experiments.md, run P1); the goal tasks have the same term
+        "stalling": RewardTermCfg("stalling", -1.0, {"min_speed": 0.1}),
         **_gait_terms(),
         **default_penalties(),
     })
