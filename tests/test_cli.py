@@ -189,27 +189,17 @@ def test_throughput_benchmark_runs_on_cpu(tmp_path):
     assert "| device |" in out.with_suffix(".md").read_text()
 
 
-def test_shipped_hierarchical_policy_walks_on_cpu(tmp_path):
-    """pretrained/confined_hier replays with play.py on a CPU machine and heads down the tunnel."""
-    checkpoints = sorted((ROOT / "pretrained" / "confined_hier").glob("model_*.pt"))
-    assert checkpoints, "pretrained/confined_hier holds no checkpoint"
+@pytest.mark.parametrize("task", ["confined_e2e", "confined_hier", "confined_param"])
+def test_shipped_policies_replay_on_cpu(tmp_path, task):
+    """pretrained/<task> replays with play.py on a CPU machine; the trunk stays up, and the
+    hierarchical policy (the one that succeeds) heads down the tunnel."""
+    checkpoints = sorted((ROOT / "pretrained" / task).glob("model_*.pt"))
+    assert checkpoints, f"pretrained/{task} holds no checkpoint"
     out = tmp_path / "play"
     res = run("play.py", f"checkpoint={checkpoints[-1]}", "steps=150", "level=easy", "video=false",
               "device=cpu", f"out={out}")
     assert res.returncode == 0, res.stderr[-2000:]
     trunk = np.load(out / "trajectory.npz")["trunk_pos"]
-    assert trunk[-1, 0] - trunk[0, 0] > 0.5, "a trained policy covers half a metre in 3 s"
-    assert trunk[:, 2].min() > 0.1, "and stays on its feet"
-
-
-@pytest.mark.parametrize("task", ["confined_e2e", "confined_param"])
-def test_shipped_baselines_replay_on_cpu(tmp_path, task):
-    """The two baselines' shipped checkpoints replay with play.py on a CPU machine without falling."""
-    checkpoints = sorted((ROOT / "pretrained" / task).glob("model_*.pt"))
-    assert checkpoints, f"pretrained/{task} holds no checkpoint"
-    out = tmp_path / "play"
-    res = run("play.py", f"checkpoint={checkpoints[-1]}", "steps=100", "level=easy", "video=false",
-              "device=cpu", f"out={out}")
-    assert res.returncode == 0, res.stderr[-2000:]
-    data = np.load(out / "trajectory.npz")
-    assert data["trunk_pos"].shape[0] == 100 and data["trunk_pos"][:, 2].min() > 0.1, "it stays on its feet for 2 s"
+    assert len(trunk) == 150 and trunk[:, 2].min() > 0.1, "it stays on its feet for 3 s"
+    if task == "confined_hier":
+        assert trunk[-1, 0] - trunk[0, 0] > 0.5, "a policy that succeeds covers half a metre in 3 s"
