@@ -108,8 +108,8 @@ def summarise(trials: dict[str, np.ndarray]) -> dict:
     return out
 
 
-def _fmt(v: float | None, pct: bool = False) -> str:
-    return "–" if v is None else (f"{100 * v:.1f} %" if pct else f"{v:.1f}")
+def _fmt(v: float | None, scale: float = 1.0, unit: str = "") -> str:
+    return "–" if v is None else f"{scale * v:.1f}{unit}"
 
 
 def markdown(results: list[dict]) -> str:
@@ -122,21 +122,23 @@ def markdown(results: list[dict]) -> str:
     def mega(v: float | None) -> str:
         return "–" if v is None else f"{v / 1e6:.1f} M"
 
+    def row(label: str, cells) -> str:
+        return f"| {label} | " + " | ".join(cells) + " |"
+
     for r in results:
         name = APPROACHES.get(r["task"], r["task"])
         paper = PAPER.get(r["task"])
         if paper:
             coll = paper["collisions"] or {}
-            success.append(f"| {name} (paper) | " + " | ".join(
-                f"{paper['success'][k]:.1f} %" if k in paper["success"] else "–" for k in levels) + " |")
-            collisions.append(f"| {name} (paper) | " + " | ".join(
-                f"{coll[k]:.1f}" if k in coll else "–" for k in levels) + " |")
-            steps.append(f"| {name} (paper) | {mega(paper['convergence_steps'])} | – |")
-        ours = f"{name} (ours, {Path(r['checkpoint']).name})"
+            label = f"{name} (paper)"
+            success.append(row(label, (_fmt(paper["success"].get(k), unit=" %") for k in levels)))
+            collisions.append(row(label, (_fmt(coll.get(k)) for k in levels)))
+            steps.append(row(label, (mega(paper["convergence_steps"]), "–")))
+        label = f"**{name} (ours, {Path(r['checkpoint']).name})**"
         lv = r["levels"]
-        success.append(f"| **{ours}** | " + " | ".join(_fmt(lv.get(k, {}).get("success_rate"), True) for k in levels) + " |")
-        collisions.append(f"| **{ours}** | " + " | ".join(_fmt(lv.get(k, {}).get("mean_collisions")) for k in levels) + " |")
-        steps.append(f"| **{ours}** | {mega(r.get('convergence_steps'))} | {mega(r.get('trained_env_steps'))} |")
+        success.append(row(label, (_fmt(lv.get(k, {}).get("success_rate"), 100, " %") for k in levels)))
+        collisions.append(row(label, (_fmt(lv.get(k, {}).get("mean_collisions")) for k in levels)))
+        steps.append(row(label, (mega(r.get("convergence_steps")), mega(r.get("trained_env_steps")))))
     trials = "; ".join(f"{k}: {results[0]['levels'][k]['trials']} trials" for k in results[0]["levels"])
     return (f"Success rate ({trials})\n\n" + "\n".join(success)
             + "\n\nMean collision count over successful trials\n\n" + "\n".join(collisions)
@@ -174,6 +176,8 @@ PROTOCOL = ("envs_per_level", "trials_per_terrain", "seed", "terrain")
 
 def load_results(paths: list[str]) -> list[dict]:
     """The per-checkpoint results of earlier benchmark JSONs; they must share one protocol."""
+    if not paths:
+        raise UsageError("tables= needs at least one benchmark JSON (tables=A.json,B.json,...)")
     results = []
     for path in paths:
         try:

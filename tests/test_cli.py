@@ -143,6 +143,7 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
     ("train.py", ["task=confined_hier", "resume=/nonexistent/model.pt"], "checkpoint not found"),
     ("play.py", ["checkpoint=/nonexistent/model.pt"], "checkpoint not found"),
     ("benchmark.py", [], "checkpoint=PATH is required"),
+    ("benchmark.py", ["tables="], "tables= needs at least one benchmark JSON"),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, script, args, message):
     before = tree(tmp_path)
