@@ -151,9 +151,25 @@ class BatchedSim(StateViews):
         self._part_of_geom = torch.as_tensor(robot.part_of_geom(mj_model), device=self.device, dtype=torch.long)
         self._terrain_geom = torch.as_tensor(mj_model.geom_bodyid == 0, device=self.device)
         self._graph = None
-        self._stream = wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.is_cuda else None
+        self._stream = self._capturable_stream() if self.is_cuda else None
         # set-up ran on Warp's own stream; from here on everything runs on torch's
         wp.synchronize_device(self.wp_device)
+
+    def _capturable_stream(self) -> "wp.Stream":
+        """The one CUDA stream torch and Warp share from here on, made torch's current stream.
+
+        torch starts on the legacy default stream, which CUDA cannot capture into a graph (Warp
+        reports it as an "unknown stream"); Warp's own stream can be captured. Putting torch's
+        work on it too keeps the env's tensor ops and the captured physics ordered on one stream
+        with no event or host synchronisation between them. A non-default stream the caller
+        already made current is kept.
+        """
+        current = torch.cuda.current_stream(self.device)
+        if current.cuda_stream != 0:
+            return wp.stream_from_torch(current)
+        stream = wp.get_device(self.wp_device).stream
+        torch.cuda.set_stream(wp.stream_to_torch(stream))
+        return stream
 
     # ------------------------------------------------------------------ views
     def _bind_views(self) -> None:

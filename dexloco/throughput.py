@@ -56,11 +56,20 @@ def versions() -> dict[str, str]:
     return out
 
 
-def _device_used_gb(device: torch.device) -> float:
+def gpu_mem_gb(device: torch.device) -> float | None:
+    """GPU memory the task holds: Warp's live allocations (model, data, contact pools) plus torch's
+    peak since the last ``reset_peak_memory_stats``; None off CUDA.
+
+    Both figures are per allocator, so sizes measured one after another in a process do not
+    see each other's cached blocks (the device's used-memory delta did, and went negative).
+    """
     if device.type != "cuda":
-        return 0.0
-    free, total = torch.cuda.mem_get_info(device)
-    return (total - free) / 2**30
+        return None
+    import warp as wp
+
+    wp_device = f"cuda:{device.index or 0}"
+    warp_bytes = wp.get_mempool_used_mem_current(wp_device) if wp.is_mempool_enabled(wp_device) else 0
+    return round((warp_bytes + torch.cuda.max_memory_allocated(device)) / 2**30, 3)
 
 
 def _timed(fn, steps: int, device: torch.device) -> float:
@@ -78,7 +87,6 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
 
     from dexloco import registry
 
-    used_before = _device_used_gb(torch.device(device))
     env = registry.make_env(task, num_envs, device,
                             overrides={"terrain.levels": json.dumps({level: 1.0}), **(env_overrides or {})})
     base = env.unwrapped
@@ -112,8 +120,7 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         "env_steps_per_s": round(env_steps * num_envs / env_time, 1),
         "train_steps_per_s": round(train_steps / train_time, 1),
         "planner_share_of_env_step": round(planner_time / env_time, 4),
-        # Warp allocates outside torch's caching allocator: count the device's used memory instead
-        "gpu_mem_gb": round(_device_used_gb(dev) - used_before, 3) if dev.type == "cuda" else None,
+        "gpu_mem_gb": gpu_mem_gb(dev),
         "torch_peak_mem_gb": round(torch.cuda.max_memory_allocated(dev) / 2**30, 3) if dev.type == "cuda" else None,
         "solver_iterations": int(sim.mj_model.opt.iterations), "decimation": sim.decimation,
         "train_overrides": train_overrides or {}, "env_overrides": env_overrides or {},
