@@ -213,6 +213,14 @@ def output_path(value: str | None) -> Path:
     return out
 
 
+def trained_steps(checkpoint: dict, progress: tuple[np.ndarray, np.ndarray] | None) -> float | None:
+    """The checkpoint's own count (resumes included); else the last progress row's."""
+    saved = (checkpoint.get("infos") or {}).get("env_steps")
+    if saved is not None:
+        return float(saved)
+    return float(progress[0][-1]) if progress else None
+
+
 def main(argv: list[str]) -> int:
     command = "python benchmark.py " + " ".join(shlex.quote(a) for a in argv)
     if any(w.startswith("tables=") for w in argv):
@@ -262,7 +270,7 @@ def main(argv: list[str]) -> int:
             "trials_per_terrain": trials, "seed": seed, "terrain": own.get("terrain") or f"eval seed {EVAL_SEED_OFFSET + seed}",
             "levels": summarise(merged),
             "convergence_steps": convergence_steps(*progress) if progress else None,
-            "trained_env_steps": float(progress[0][-1]) if progress else None,
+            "trained_env_steps": trained_steps(checkpoint, progress),
             "wall_s": round(time.perf_counter() - start, 1),
         })
     write_outputs(results, out, command)

@@ -25,6 +25,7 @@ from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_
                          parse_kv, pick_device, run_main, split_overrides)
 from dexloco.config import apply_overrides
 from dexloco.distributed import context_from_env, rank_device, rank_seeds
+from dexloco.managers import GoalCurriculum, find_manager
 
 OWNED = {"task", "num_envs", "max_iterations", "max_minutes", "seed", "device", "run_name", "resume", "log_root"}
 
@@ -34,7 +35,13 @@ class TimeBudgetReached(Exception):
 
 
 class CheckpointingRunner(OnPolicyRunner):
-    """OnPolicyRunner whose checkpoints are written atomically and carry the run config."""
+    """OnPolicyRunner whose checkpoints are written atomically and carry the run config.
+
+    They also carry ``env_steps``, the env steps the policy has trained on over all its runs:
+    iterations alone cannot give it once a run is resumed with another batch size.
+    """
+
+    env_steps = 0  # kept current by Progress
 
     def __init__(self, env, train_cfg: dict, log_dir: str | None, device: str, run: RunConfig) -> None:
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
@@ -43,7 +50,10 @@ class CheckpointingRunner(OnPolicyRunner):
     def save(self, path: str, infos: dict | None = None) -> None:
         saved = self.alg.save()
         saved["iter"] = self.current_learning_iteration
-        saved["infos"] = {"run_config": self.run_config.to_json(), **(infos or {})}
+        saved["infos"] = {"run_config": self.run_config.to_json(), "env_steps": int(self.env_steps), **(infos or {})}
+        curriculum = find_manager(self.env, GoalCurriculum)
+        if curriculum is not None:  # else a resumed run would restart every goal at the first distance
+            saved["infos"]["curriculum"] = curriculum.state_dict()
         atomic_torch_save(saved, Path(path))
 
 
@@ -51,14 +61,14 @@ class Progress:
     """One line per iteration, and the same figures as a CSV row."""
 
     def __init__(self, env, steps_per_iteration: int, first_it: int, total_it: int, csv_path: Path | None,
-                 max_seconds: float | None = None) -> None:
+                 max_seconds: float | None = None, first_env_steps: int = 0) -> None:
         self.max_seconds = max_seconds
         self.env = env.unwrapped
         self.steps_per_iteration = steps_per_iteration
         self.first_it, self.total_it = first_it, total_it
         self.start = time.perf_counter()
         self.csv_path = csv_path
-        self.env_steps = 0
+        self.first_env_steps = self.env_steps = first_env_steps
         if csv_path is not None and not csv_path.exists():
             csv_path.write_text("iteration,env_steps,wall_s,steps_per_s,mean_return,success_rate,"
                                 "success_easy,success_medium,success_hard\n")
@@ -66,9 +76,12 @@ class Progress:
     def __call__(self, runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
         done_its = it - self.first_it + 1
         elapsed = time.perf_counter() - self.start
-        self.env_steps = (it + 1) * self.steps_per_iteration
+        self.env_steps = self.first_env_steps + done_its * self.steps_per_iteration
+        runner.env_steps = self.env_steps
         rate = done_its * self.steps_per_iteration / max(elapsed, 1e-9)
         eta = elapsed / done_its * (self.total_it - it - 1)
+        if self.max_seconds is not None:  # the run ends at max_minutes if that comes first
+            eta = min(eta, max(self.max_seconds - elapsed, 0.0))
         stats = {k: float(v) for k, v in self.env.episode_stats.values.items()}
         ret, success = stats.get("Episode/return", 0.0), stats.get("Episode/success_rate", 0.0)
         levels = [stats.get(f"Episode/success_rate_{lv}", 0.0) for lv in ("easy", "medium", "hard")]
@@ -82,6 +95,30 @@ class Progress:
                         + ",".join(f"{v:.5f}" for v in levels) + "\n")
         if self.max_seconds is not None and elapsed >= self.max_seconds and it + 1 < self.total_it:
             raise TimeBudgetReached
+
+
+def trained_env_steps(checkpoint: dict, previous: RunConfig) -> int:
+    """Env steps behind a checkpoint. One written before the count was saved is taken to have
+    trained every iteration at its own run's batch size (true unless it was itself resumed
+    with another one)."""
+    infos = checkpoint.get("infos") or {}
+    if "env_steps" in infos:
+        return int(infos["env_steps"])
+    iterations = (checkpoint.get("iter") or 0) + 1
+    return iterations * previous.train.num_steps_per_env * previous.env.num_envs * previous.world_size
+
+
+def copy_history(checkpoint_path: Path, csv_path: Path, first_it: int) -> int:
+    """Start ``csv_path`` with the resumed run's progress rows before ``first_it``, so that each
+    run's progress.csv is the policy's whole curve (convergence is read from it). Returns the
+    number of rows copied; none when the checkpoint has no progress.csv beside it."""
+    earlier = checkpoint_path.parent / "progress.csv"
+    if not earlier.is_file():
+        return 0
+    header, *rows = earlier.read_text().splitlines()
+    kept = [r for r in rows if r and int(r.split(",", 1)[0]) < first_it]
+    csv_path.write_text("\n".join([header, *kept]) + "\n")
+    return len(kept)
 
 
 def make_run_dir(log_root: Path, task: str, run_name: str) -> Path:
@@ -114,7 +151,7 @@ def main(argv: list[str]) -> int:
         device = rank_device(ctx, pick_device(own.get("device")))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    checkpoint = None
+    checkpoint, previous = None, None
     if own.get("resume"):
         checkpoint, previous = load_checkpoint(own["resume"])
         if previous.task != task:
@@ -157,15 +194,24 @@ def main(argv: list[str]) -> int:
     if run_dir is not None:
         atomic_write_json(run_dir / "config.json", run.to_json())
     runner = CheckpointingRunner(env, train_cfg.to_rsl_rl(), None if run_dir is None else str(run_dir), device, run)
-    start_it = 0
+    start_it, start_steps = 0, 0
+    csv_path = None if run_dir is None else run_dir / "progress.csv"
     if checkpoint is not None:
         runner.alg.load(checkpoint, None, True)
         runner.current_learning_iteration = checkpoint.get("iter") or 0
         start_it = runner.current_learning_iteration + 1
-        print(f"[train] resumed from {own['resume']} at iteration {start_it}")
+        start_steps = trained_env_steps(checkpoint, previous)
+        curriculum = find_manager(env, GoalCurriculum)
+        saved_curriculum = (checkpoint.get("infos") or {}).get("curriculum")
+        if curriculum is not None and saved_curriculum is not None:
+            curriculum.load_state_dict(saved_curriculum)
+            print(f"[train] goal curriculum continued: mean distance {float(curriculum.distance.mean()):.2f} m")
+        copied = copy_history(Path(own["resume"]), csv_path, start_it) if csv_path is not None else 0
+        print(f"[train] resumed from {own['resume']} at iteration {start_it} after {start_steps:,} env steps"
+              f" ({copied} earlier progress rows kept)")
     steps_per_it = train_cfg.num_steps_per_env * env_cfg.num_envs
     progress = Progress(env, steps_per_it * ctx.world_size, start_it, start_it + train_cfg.max_iterations,
-                        None if run_dir is None else run_dir / "progress.csv", max_seconds)
+                        csv_path, max_seconds, first_env_steps=start_steps)
     runner.iteration_callbacks.append(progress)
     print(f"[train] task {task}: {env_cfg.num_envs} envs on {device}, {train_cfg.max_iterations} iterations "
           f"of {steps_per_it:,} env steps; writing {run_dir}", flush=True)

@@ -138,7 +138,11 @@ class GoalCurriculum(EnvWrapper):
             object.__setattr__(self, name, value)
         base.reset_hooks.insert(0, self._on_reset)
         base.step_hooks.append(self._log)
-        self._place_goals(base, torch.ones(n, dtype=torch.bool, device=dev))
+        self._restart_goals(base)
+
+    def _restart_goals(self, base) -> None:
+        """Every env's goal at its distance now, with its plan and observation to match."""
+        self._place_goals(base, torch.ones(base.num_envs, dtype=torch.bool, device=base.device))
         if base.command_manager.uses_planner:
             base.command_manager.replan_all(base)
         base._update_commands()
@@ -165,9 +169,39 @@ class GoalCurriculum(EnvWrapper):
         cm = env.command_manager
         cm.goal_xy = torch.where(mask[:, None], goal, cm.goal_xy)
 
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Per-env distances and their episode counts, for a checkpoint."""
+        return {"distance": self.distance.cpu(), "episodes": self.episodes.cpu(), "successes": self.successes.cpu()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Continue a saved curriculum. With another number of envs, each env draws its distance
+        from the saved ones (seeded) and its counts restart; the goals are placed at once."""
+        base = self.unwrapped
+        n, dev = base.num_envs, base.device
+        saved = state["distance"].to(dev, torch.float32).clamp(self.cur_cfg.start_distance, self.max_distance)
+        if len(saved) == n:
+            self.distance[:] = saved
+            self.episodes[:] = state["episodes"].to(dev)
+            self.successes[:] = state["successes"].to(dev)
+        else:
+            gen = torch.Generator().manual_seed(int(base.cfg.seed))
+            self.distance[:] = saved[torch.randint(len(saved), (n,), generator=gen).to(dev)]
+            self.episodes.zero_()
+            self.successes.zero_()
+        self._restart_goals(base)
+
     def _log(self, env, extras: dict) -> None:
         extras["log"]["Curriculum/goal_distance"] = self.distance.mean()
         extras["log"]["Curriculum/at_final_goal"] = (self.distance >= self.max_distance - 1e-6).float().mean()
+
+
+def find_manager(env, kind: type):
+    """The wrapper of type ``kind`` in ``env``'s stack, or None."""
+    while env is not None:
+        if isinstance(env, kind):
+            return env
+        env = env.__dict__.get("env")
+    return None
 
 
 def wrap_managers(env, cfg):

@@ -28,12 +28,15 @@ PAPER = {
 
 
 def convergence_steps(env_steps: np.ndarray, success: np.ndarray, window: int = 20,
-                      fraction: float = 0.95) -> float | None:
-    """Env steps until the success rate stops rising.
+                      fraction: float = 0.95, final: int = 50) -> float | None:
+    """Env steps until the success rate has settled.
 
     The per-iteration success rate is smoothed with a trailing running mean over ``window``
-    iterations; training has converged at the first iteration whose smoothed rate reaches
-    ``fraction`` of the best smoothed rate of the whole run. None if the run never succeeded.
+    iterations; its final level is the mean of the smoothed rate over the last ``final``
+    iterations. Training has converged at the first iteration from which the smoothed rate stays
+    at or above ``fraction`` of that level to the end. Staying, not first touching: right after
+    a resume the first episodes to finish are the quick successes, and a spike there must not
+    count. None if the run never succeeded, or had not settled by its last iteration.
     """
     env_steps = np.asarray(env_steps, dtype=float)
     success = np.asarray(success, dtype=float)
@@ -42,10 +45,15 @@ def convergence_steps(env_steps: np.ndarray, success: np.ndarray, window: int = 
     kernel = np.ones(min(window, len(success)))
     smooth = np.convolve(success, kernel, mode="full")[: len(success)] / np.minimum(
         np.arange(1, len(success) + 1), len(kernel))
-    best = smooth.max()
-    if best <= 0:
+    level = smooth[-final:].mean()
+    if level <= 0:
         return None
-    return float(env_steps[int(np.argmax(smooth >= fraction * best))])
+    below = np.flatnonzero(smooth < fraction * level)
+    if len(below) == 0:
+        return float(env_steps[0])
+    if below[-1] == len(success) - 1:
+        return None
+    return float(env_steps[below[-1] + 1])
 
 
 def read_progress(path: Path) -> tuple[np.ndarray, np.ndarray] | None:

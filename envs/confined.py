@@ -265,18 +265,18 @@ class ConfinedEnv(VecEnv):
         self.command_manager.reset(self, mask)
 
     def _episode_log(self, done: torch.Tensor, fell: torch.Tensor, nan: torch.Tensor) -> dict[str, torch.Tensor]:
-        stats = self.episode_stats
-        for name, sums in self.reward_manager.pop_episode_sums(done).items():
-            stats.update(f"Episode_Reward/{name}", sums, done)
-        stats.update("Episode/return", self._episode_return, done)
-        self._episode_return.masked_fill_(done, 0.0)
-        stats.update("Episode/success_rate", self.success.float(), done)
-        stats.update("Episode/fall_rate", fell.float(), done)
-        stats.update("Episode/length_s", self.episode_length_buf.float() * self.dt, done)
+        values = {f"Episode_Reward/{name}": sums for name, sums in self.reward_manager.pop_episode_sums(done).items()}
+        success = self.success.float()
+        values.update({"Episode/return": self._episode_return, "Episode/success_rate": success,
+                       "Episode/fall_rate": fell.float(), "Episode/length_s": self.episode_length_buf.float() * self.dt})
+        masks = {name: done for name in values}
         for k, level in enumerate(T.LEVELS):
-            stats.update(f"Episode/success_rate_{level}", self.success.float(), done & (self.level_ids == k))
+            values[f"Episode/success_rate_{level}"] = success
+            masks[f"Episode/success_rate_{level}"] = done & (self.level_ids == k)
+        self.episode_stats.update(values, masks)
+        self._episode_return.masked_fill_(done, 0.0)
         self.nan_resets += nan.sum()
-        log = dict(stats.values)
+        log = self.episode_stats.values
         log["Episode/nan_resets"] = self.nan_resets
         log["Planner/valid_fraction"] = self.command_manager.plan_valid.float().mean()
         return log
@@ -287,21 +287,36 @@ class EpisodeStats:
 
     Each step blends the mean of the episodes that just ended into the running value with weight
     n / (n + horizon), so the figure tracks the last few hundred episodes without a host sync.
+    All figures are updated together as one (figures, envs) tensor: a handful of kernels per step
+    however many figures are logged.
     """
 
     def __init__(self, device: torch.device, horizon: float = 256.0) -> None:
         self.device = device
         self.horizon = horizon
-        self.values: dict[str, torch.Tensor] = {}
-        self._counts: dict[str, torch.Tensor] = {}
+        self.names: list[str] = []
+        self._values = torch.zeros(0, device=device)
+        self._counts = torch.zeros(0, device=device)
 
-    def update(self, name: str, values: torch.Tensor, done: torch.Tensor) -> None:
-        if name not in self.values:
-            self.values[name] = torch.zeros((), device=self.device)
-            self._counts[name] = torch.zeros((), device=self.device)
-        n = done.sum().float()
-        mean = (values * done).sum() / n.clamp(min=1.0)
+    @property
+    def values(self) -> dict[str, torch.Tensor]:
+        """Figure name -> running mean (a 0-d device tensor)."""
+        return dict(zip(self.names, self._values.unbind(0)))
+
+    def update(self, values: dict[str, torch.Tensor], masks: dict[str, torch.Tensor]) -> None:
+        """Blend in ``values[name]`` (N,) over the envs where ``masks[name]`` (N,) is True."""
+        names = list(values)
+        if not self.names:
+            self.names = names
+            self._values = torch.zeros(len(names), device=self.device)
+            self._counts = torch.zeros(len(names), device=self.device)
+        elif names != self.names:
+            raise ValueError(f"episode figures changed from {self.names} to {names}")
+        v = torch.stack([values[k] for k in names])
+        m = torch.stack([masks[k] for k in names]).float()
+        n = m.sum(dim=1)
+        mean = (v * m).sum(dim=1) / n.clamp(min=1.0)
         # the first episodes seen set the value outright; later ones blend in
-        w = torch.where(self._counts[name] == 0, (n > 0).float(), n / (n + self.horizon))
-        self._counts[name] += n
-        self.values[name] = self.values[name] + w * (mean - self.values[name])
+        w = torch.where(self._counts == 0, (n > 0).float(), n / (n + self.horizon))
+        self._counts += n
+        self._values = self._values + w * (mean - self._values)

@@ -18,8 +18,7 @@ def scan_points(cfg) -> torch.Tensor:
 def scandots(env) -> torch.Tensor:
     """Floor then ceiling heights relative to the trunk at the scandots, (N, 2P)."""
     pts = rotate_xy(env.scan_local.expand(env.num_envs, -1, -1), env.trunk_yaw) + env.trunk_pos[:, None, :2]
-    floor = env.terrain.floor_height(env.terrain_ids, pts)
-    ceiling = env.terrain.ceiling_height(env.terrain_ids, pts)
+    floor, ceiling = env.terrain.floor_and_ceiling(env.terrain_ids, pts)
     z = env.trunk_pos[:, 2:3]
     return torch.cat([floor - z, ceiling - z], dim=1)
 

@@ -146,17 +146,17 @@ class Terrain:
             self._cache[key] = (self.pyramids.to(device), self.mask.to(device))
         return self._cache[key]
 
-    def _pyramid_heights(self, env_ids: torch.Tensor, xy: torch.Tensor, layer: int) -> torch.Tensor:
-        """Largest pyramid protrusion |h|·(1 − max(|dx|/a, |dy|/b)) of one layer at xy, (K, P)."""
+    def _pyramid_heights(self, env_ids: torch.Tensor, xy: torch.Tensor, layers: slice) -> torch.Tensor:
+        """Largest pyramid protrusion |h|·(1 − max(|dx|/a, |dy|/b)) at xy per layer, (K, P, L)."""
         pyr, mask = self._on(xy.device)
-        sl = slice(layer * SLOTS_PER_LAYER, (layer + 1) * SLOTS_PER_LAYER)
-        p = pyr[env_ids, sl]  # (K, 12, 6)
+        sl = slice(layers.start * SLOTS_PER_LAYER, layers.stop * SLOTS_PER_LAYER)
+        p = pyr[env_ids, sl]  # (K, 12 L, 6)
         m = mask[env_ids, sl]
         dx = (xy[:, :, None, 0] - p[:, None, :, 0]).abs() / (0.5 * p[:, None, :, 3])
         dy = (xy[:, :, None, 1] - p[:, None, :, 1]).abs() / (0.5 * p[:, None, :, 4])
         rise = p[:, None, :, 5].abs() * (1.0 - torch.maximum(dx, dy)).clamp(min=0.0)
-        rise = torch.where(m[:, None, :], rise, torch.zeros((), device=xy.device))
-        return rise.amax(dim=2)
+        rise = rise.masked_fill(~m[:, None, :], 0.0)
+        return rise.unflatten(2, (-1, SLOTS_PER_LAYER)).amax(dim=3)
 
     def _check_query(self, env_ids, xy) -> tuple[torch.Tensor, torch.Tensor]:
         xy = torch.as_tensor(xy, dtype=torch.float32)
@@ -165,20 +165,28 @@ class Terrain:
             raise ValueError(f"xy must be (len(env_ids), P, 2), got {tuple(xy.shape)} for {env_ids.shape[0]} envs")
         return env_ids, xy
 
+    def _solid_where_wall(self, xy: torch.Tensor, height: torch.Tensor) -> torch.Tensor:
+        return height.masked_fill(xy[..., 1].abs() >= self.wall_y, self.ceiling_z)
+
     def floor_height(self, env_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
         """Floor height (m) at world points ``xy`` (K, P, 2) of environments ``env_ids`` (K,) → (K, P).
 
         Inside a side wall (|y| ≥ wall_y) floor and ceiling both read ``ceiling_z``: solid.
         """
         env_ids, xy = self._check_query(env_ids, xy)
-        floor = self._pyramid_heights(env_ids, xy, 0)
-        return torch.where(xy[..., 1].abs() >= self.wall_y, torch.full_like(floor, self.ceiling_z), floor)
+        return self._solid_where_wall(xy, self._pyramid_heights(env_ids, xy, slice(0, 1))[..., 0])
 
     def ceiling_height(self, env_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
         """Ceiling height (m) at ``xy`` (K, P, 2) → (K, P); inside a wall it equals the floor."""
         env_ids, xy = self._check_query(env_ids, xy)
-        ceiling = self.ceiling_z - self._pyramid_heights(env_ids, xy, 1)
-        return torch.where(xy[..., 1].abs() >= self.wall_y, torch.full_like(ceiling, self.ceiling_z), ceiling)
+        return self._solid_where_wall(xy, self.ceiling_z - self._pyramid_heights(env_ids, xy, slice(1, 2))[..., 0])
+
+    def floor_and_ceiling(self, env_ids: torch.Tensor, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``floor_height`` and ``ceiling_height`` at the same points in one pass (half the kernels)."""
+        env_ids, xy = self._check_query(env_ids, xy)
+        rise = self._pyramid_heights(env_ids, xy, slice(0, 2))
+        both = self._solid_where_wall(xy[:, :, None], torch.stack([rise[..., 0], self.ceiling_z - rise[..., 1]], -1))
+        return both[..., 0], both[..., 1]
 
     # ------------------------------------------------------------------ geometry
     def pyramid_vertices(self, env_id: int) -> list[np.ndarray]:

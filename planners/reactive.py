@@ -103,8 +103,7 @@ class ReactivePlanner:
     def validity(self, env_ids: torch.Tensor, trunk_xy: torch.Tensor, trunk_yaw: torch.Tensor) -> torch.Tensor:
         """Penetration (m) of every candidate, (K, C); 0 means the pose is valid."""
         grid = rotate_xy(self.grid_local.expand(len(env_ids), -1, -1), trunk_yaw) + trunk_xy[:, None]
-        floor = self.terrain.floor_height(env_ids, grid)  # (K, G)
-        ceiling = self.terrain.ceiling_height(env_ids, grid)
+        floor, ceiling = self.terrain.floor_and_ceiling(env_ids, grid)  # (K, G) each
         lowest = (floor[:, self._bottom_idx] - self._bottom_off).amax(-1)  # (K, U): least trunk height
         highest = (ceiling[:, self._top_idx] - self._top_off).amin(-1)  # (K, U): greatest trunk height
         h = self._height

@@ -33,23 +33,25 @@ class RewardManager:
             scale = cfg.weight * (dt if cfg.scale_by_dt else 1.0)
             if scale != 0.0:
                 self.terms.append((name, fn, dict(cfg.params), scale))
-        self.episode_sums = {name: torch.zeros(num_envs, device=device) for name, *_ in self.terms}
+        self.names = [name for name, *_ in self.terms]
+        # one (terms, envs) tensor, so the per-step bookkeeping is a few kernels, not a few per term
+        self.episode_sums = torch.zeros(len(self.terms), num_envs, device=device)
+        self._scales = torch.tensor([t[3] for t in self.terms], device=device)[:, None]
+        self._unpaid_on_divergence = torch.tensor([not t[1].paid_on_divergence for t in self.terms],
+                                                  dtype=torch.bool, device=device)[:, None]
 
     def compute(self, env, diverged: torch.Tensor | None = None) -> torch.Tensor:
         """Weighted sum of the terms; in ``diverged`` worlds only terms paid on divergence count."""
-        total = torch.zeros(env.num_envs, device=env.device)
-        for name, fn, params, scale in self.terms:
-            value = fn(env, **params) * scale
-            if diverged is not None and not fn.paid_on_divergence:
-                value = torch.where(diverged, torch.zeros_like(value), value)
-            total += value
-            self.episode_sums[name] += value
-        return total
+        if not self.terms:
+            return torch.zeros(env.num_envs, device=env.device)
+        values = torch.stack([fn(env, **params) for _, fn, params, _ in self.terms]) * self._scales
+        if diverged is not None:
+            values = values.masked_fill(self._unpaid_on_divergence & diverged[None], 0.0)
+        self.episode_sums += values
+        return values.sum(dim=0)
 
     def pop_episode_sums(self, done: torch.Tensor) -> dict[str, torch.Tensor]:
         """Episode sums of the finished envs (masked, no sync), and zero them."""
-        out = {}
-        for name, sums in self.episode_sums.items():
-            out[name] = sums.clone()
-            sums.masked_fill_(done, 0.0)
-        return out
+        sums = self.episode_sums.clone()
+        self.episode_sums.masked_fill_(done[None], 0.0)
+        return dict(zip(self.names, sums.unbind(0)))

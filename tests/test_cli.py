@@ -52,12 +52,28 @@ def test_train_writes_config_checkpoints_progress(trained):
 def test_resume_continues(trained, tmp_path):
     _, run_dir, _ = trained
     res = run("train.py", "task=confined_hier", f"resume={run_dir / 'model_1.pt'}", "max_iterations=1",
-              f"log_root={tmp_path}")
+              "num_envs=4", f"log_root={tmp_path}")
     assert res.returncode == 0, res.stderr[-2000:]
     new_dir = next((tmp_path / "confined_hier").iterdir())
     assert (new_dir / "model_2.pt").is_file(), sorted(p.name for p in new_dir.iterdir())
     assert "resumed from" in res.stdout
-    assert json.loads((new_dir / "config.json").read_text())["env"]["num_envs"] == 8, "the saved config is reused"
+    cfg = json.loads((new_dir / "config.json").read_text())
+    assert cfg["env"]["num_envs"] == 4 and cfg["train"]["num_steps_per_env"] == 8, "the saved config is reused"
+    # two iterations of 8 envs x 8 steps, then one of 4 x 8: counted, not inferred from the iteration
+    assert torch.load(new_dir / "model_2.pt", weights_only=False)["infos"]["env_steps"] == 2 * 64 + 32
+    rows = [r.split(",") for r in (new_dir / "progress.csv").read_text().strip().splitlines()[1:]]
+    assert [(int(r[0]), int(r[1])) for r in rows] == [(0, 64), (1, 128), (2, 160)], "the curve keeps its history"
+
+
+def test_goal_curriculum_survives_resume(tmp_path):
+    res = run("train.py", "task=confined_e2e", "max_iterations=1", f"log_root={tmp_path / 'a'}", *SMALL)
+    assert res.returncode == 0, res.stderr[-2000:]
+    ckpt = next((tmp_path / "a" / "confined_e2e").iterdir()) / "model_0.pt"
+    assert torch.load(ckpt, weights_only=False)["infos"]["curriculum"]["distance"].shape == (8,)
+    res = run("train.py", "task=confined_e2e", f"resume={ckpt}", "max_iterations=1", "num_envs=4",
+              f"log_root={tmp_path / 'b'}")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "goal curriculum continued: mean distance 0.60 m" in res.stdout
 
 
 def test_play_writes_figure_and_trajectory(trained, tmp_path):
@@ -174,6 +190,12 @@ def test_convergence_rule():
     at = convergence_steps(steps, success, window=5, fraction=0.95)
     assert 45_000 <= at <= 55_000
     assert convergence_steps(steps, np.zeros(100)) is None
+    # a resume spike (quick successes finishing first) early on does not count as convergence
+    spiky = success.copy()
+    spiky[10:13] = 1.0
+    assert convergence_steps(steps, spiky, window=5, fraction=0.95) == at
+    collapsed = np.concatenate([np.full(90, 0.9), np.full(10, 0.3)])
+    assert convergence_steps(steps, collapsed, window=5) is None, "not settled: it fell away at the end"
 
 
 def test_throughput_benchmark_runs_on_cpu(tmp_path):

@@ -131,6 +131,17 @@ def test_goal_curriculum_rule():
     assert env.distance.tolist() == pytest.approx([0.8, 0.8, 0.6, 0.6])
     assert env.episodes.tolist() == [0, 0, 4, 0], "promotion restarts the statistics"
 
+    # a checkpoint's curriculum continues where it was: same envs as saved, or drawn from it
+    state = env.state_dict()
+    other = registry.make_env("confined_e2e", 4, "cpu", **{"domain_rand.enabled": False})
+    other.load_state_dict(state)
+    assert other.distance.tolist() == pytest.approx([0.8, 0.8, 0.6, 0.6]) and other.episodes.tolist() == [0, 0, 4, 0]
+    assert torch.allclose(other.unwrapped.command_manager.goal_xy[:, 0], -1.75 + other.distance)
+    state["distance"] = torch.tensor([1.4, 2.0])
+    other.load_state_dict(state)
+    assert all(min(abs(d - 1.4), abs(d - 2.0)) < 1e-6 for d in other.distance.tolist()) and other.episodes.sum() == 0
+    assert torch.allclose(other.unwrapped.command_manager.goal_xy[:, 0], -1.75 + other.distance)
+
 
 def test_planner_open_tunnel_goes_straight():
     terrain = one_pyramid_terrain([(0, [1.5, 0.8, 0.0, 0.2, 0.2, 0.2])], 1)
@@ -240,6 +251,35 @@ def test_reward_config_is_checked_at_build_time():
     m = RewardManager({"s": RewardTermCfg("stalling", -1.0), "g": RewardTermCfg("goal_reached", 2.0, scale_by_dt=False)},
                       2, 0.02, torch.device("cpu"))
     assert m.compute(_fake_env()).tolist() == pytest.approx([2.0, -0.02])
+
+
+def test_reward_episode_sums_skip_diverged_worlds():
+    from rewards.manager import RewardManager
+    m = RewardManager({"s": RewardTermCfg("stalling", -1.0), "g": RewardTermCfg("goal_reached", 2.0, scale_by_dt=False),
+                       "f": RewardTermCfg("fell", -10.0, scale_by_dt=False)}, 2, 0.02, torch.device("cpu"))
+    env = _fake_env()
+    assert m.compute(env).tolist() == pytest.approx([2.0, -10.02])
+    # world 1 diverged: only the fall penalty (paid on divergence) counts there
+    assert m.compute(env, diverged=torch.tensor([False, True])).tolist() == pytest.approx([2.0, -10.0])
+    sums = m.pop_episode_sums(torch.tensor([True, False]))
+    assert {k: v.tolist() for k, v in sums.items()} == {"s": pytest.approx([0.0, -0.02]), "g": pytest.approx([4.0, 0.0]),
+                                                       "f": pytest.approx([0.0, -20.0])}
+    after = m.pop_episode_sums(torch.tensor([False, False]))
+    assert after["g"].tolist() == [0.0, 0.0] and after["f"].tolist() == pytest.approx([0.0, -20.0]), "only done worlds restart"
+
+
+def test_episode_stats_blend_per_figure():
+    from envs.confined import EpisodeStats
+    stats = EpisodeStats(torch.device("cpu"), horizon=2.0)
+    yes, no = torch.tensor([True, True]), torch.tensor([False, False])
+    stats.update({"a": torch.tensor([1.0, 3.0]), "b": torch.tensor([5.0, 7.0])}, {"a": yes, "b": no})
+    assert {k: float(v) for k, v in stats.values.items()} == {"a": 2.0, "b": 0.0}
+    stats.update({"a": torch.tensor([4.0, 9.0]), "b": torch.tensor([5.0, 7.0])},
+                 {"a": torch.tensor([True, False]), "b": torch.tensor([False, True])})
+    # a: one more episode blends in with weight 1 / (1 + 2); b: its first episode sets it outright
+    assert {k: float(v) for k, v in stats.values.items()} == pytest.approx({"a": 2.0 + (4.0 - 2.0) / 3, "b": 7.0})
+    with pytest.raises(ValueError, match="episode figures changed"):
+        stats.update({"a": torch.ones(2)}, {"a": yes})
 
 
 def test_config_overrides_are_strict():

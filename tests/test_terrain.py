@@ -96,6 +96,8 @@ def test_heights_match_mujoco_ray_casts():
         q = torch.tensor(xy[None], dtype=torch.float32)
         floor = terrain.floor_height(torch.tensor([env]), q)[0].numpy()
         ceil = terrain.ceiling_height(torch.tensor([env]), q)[0].numpy()
+        both = terrain.floor_and_ceiling(torch.tensor([env]), q)
+        assert np.array_equal(both[0][0].numpy(), floor) and np.array_equal(both[1][0].numpy(), ceil)
         geomid = np.zeros(1, np.int32)
         for (x, y), f, c in zip(xy, floor, ceil):
             if c - f < 0.004:  # tips meet: no free space to cast through
