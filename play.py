@@ -115,7 +115,7 @@ def main(argv: list[str]) -> int:
                 print(f"[play] step {t}/{steps}  trunk x {qpos[-1][0]:+.2f} m", flush=True)
     qpos_arr = np.array(qpos)
     np.savez(out / "trajectory.npz", qpos=qpos_arr, trunk_pos=qpos_arr[:, :3], trunk_quat=qpos_arr[:, 3:7],
-             local_goal=np.array(local_goal), goal=np.array(base.command_manager.goal_xy[0].cpu()),
+             local_goal=np.array(local_goal), goal=base.command_manager.goal_xy[0].cpu().numpy(),
              collisions=np.array(collisions), dt=base.dt, success=success0, finished=done0,
              pyramids=base.terrain.pyramids[0].numpy(), mask=base.terrain.mask[0].numpy(), level=level)
     T.draw(base.terrain, 0, out / "path.png", trunk_path=qpos_arr[:, :3])
