@@ -8,7 +8,7 @@ Writes logs/<task>/<timestamp>[_<run_name>]/: config.json (the resolved env and 
 tensorboard events, progress.csv (one row per iteration) and model_<it>.pt checkpoints, each
 written atomically and carrying its run config. One progress line per iteration with an ETA.
 ``max_minutes`` ends the run cleanly (with a checkpoint) once that much time has passed; resume
-continues it.
+continues it: the env-step count, the goal curriculum and the earlier progress rows carry over.
 """
 
 from __future__ import annotations

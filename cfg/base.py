@@ -71,6 +71,9 @@ class PlannerCfg:
     footprint_samples: tuple[int, int] = (5, 3)  # points along length, width on the bottom and top faces
     grid_resolution: float = 0.05  # local height grid the candidates read (authors: 5 cm)
     rotation_penalty: float = 0.1  # score per rad of |roll| + |pitch| + |yaw|
+    # among poses that differ only in height, the one nearest this wins (the skills task commands
+    # it); before, the first listed (0.23 m) won every tie. Its weight is far below any xy step.
+    preferred_height: float = 0.27
     replan_period_s: float = 0.2  # each env's planner slot comes round this often
     reach_distance: float = 0.3  # the local goal counts as reached (and is replaced) within this distance (authors)
     max_goal_age_s: float = 1.0  # a local goal not reached by then is replanned anyway

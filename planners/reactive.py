@@ -94,7 +94,8 @@ class ReactivePlanner:
         s = bottom.shape[0]
         self._bottom_idx = flat[:, :s].to(self.device)
         self._top_idx = flat[:, s:].to(self.device)
-        self._rotation_cost = cfg.rotation_penalty * cand[:, 3:].abs().sum(-1).to(self.device)
+        self._pose_cost = (cfg.rotation_penalty * cand[:, 3:].abs().sum(-1)
+                               + 1e-3 * (cand[:, 2] - cfg.preferred_height).abs()).to(self.device)
 
     @property
     def num_candidates(self) -> int:
@@ -126,7 +127,7 @@ class ReactivePlanner:
         """
         penetration = self.validity(env_ids, trunk_xy, trunk_yaw)
         cand_xy = rotate_xy(self.candidates[None, :, :2].expand(len(env_ids), -1, -1), trunk_yaw) + trunk_xy[:, None]
-        score = (cand_xy - goal_xy[:, None]).norm(dim=-1) + self._rotation_cost  # (K, C)
+        score = (cand_xy - goal_xy[:, None]).norm(dim=-1) + self._pose_cost  # (K, C)
         valid = penetration <= 0.0
         any_valid = valid.any(dim=1)
         # one argmin for both cases: valid poses rank by score; without any, least penetration wins

@@ -152,6 +152,7 @@ def test_planner_open_tunnel_goes_straight():
     assert valid.all()
     assert pose[0, :2].tolist() == pytest.approx([-0.5, 0.0], abs=1e-5)
     assert pose[0, 3:].abs().max() < 1e-6, "no needless tilt or turn"
+    assert pose[0, 2] == pytest.approx(0.27), "with every height free, the preferred one"
     # 0.4 m from the goal (closer than the candidates' 0.5 m reach), the goal itself is the target
     pose, _ = planner.plan(torch.tensor([0]), torch.tensor([[1.35, 0.1]]), torch.tensor([0.0]), torch.tensor([[1.75, 0.0]]))
     assert pose[0, :2].tolist() == pytest.approx([1.75, 0.0])
