@@ -175,7 +175,9 @@ class GoalCurriculum(EnvWrapper):
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         """Continue a saved curriculum. With another number of envs, each env draws its distance
-        from the saved ones (seeded) and its counts restart; the goals are placed at once."""
+        from the saved ones (seeded) and its counts restart; the goals are placed at once. No
+        distance goes below this run's ``start_distance``, so raising it on resume moves every
+        env at least that far out."""
         base = self.unwrapped
         n, dev = base.num_envs, base.device
         saved = state["distance"].to(dev, torch.float32).clamp(self.cur_cfg.start_distance, self.max_distance)

@@ -152,7 +152,7 @@ class BatchedSim(StateViews):
         self._terrain_geom = torch.as_tensor(mj_model.geom_bodyid == 0, device=self.device)
         self._graph = None
         self._stream = self._capturable_stream() if self.is_cuda else None
-        # set-up ran on Warp's own stream; from here on everything runs on torch's
+        # let the set-up's launches finish before torch's work, now on the shared stream, begins
         wp.synchronize_device(self.wp_device)
 
     def _capturable_stream(self) -> "wp.Stream":

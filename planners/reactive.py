@@ -95,7 +95,7 @@ class ReactivePlanner:
         self._bottom_idx = flat[:, :s].to(self.device)
         self._top_idx = flat[:, s:].to(self.device)
         self._pose_cost = (cfg.rotation_penalty * cand[:, 3:].abs().sum(-1)
-                               + 1e-3 * (cand[:, 2] - cfg.preferred_height).abs()).to(self.device)
+                           + 1e-3 * (cand[:, 2] - cfg.preferred_height).abs()).to(self.device)
 
     @property
     def num_candidates(self) -> int:
