@@ -59,6 +59,10 @@ def param_env_cfg() -> ConfinedEnvCfg:
         # standing earns exp(-v_cmd²/σ) = 0.37 of the tracking reward and walking over pyramids
         # costs collisions (docs/experiments.md, run P1); the goal tasks have the same term
         "stalling": RewardTermCfg("stalling", -1.0, {"min_speed": 0.1}),
+        # not in the paper either: with tracking and stalling alone the policy still stood or
+        # shuffled after 27 M steps (P2-P3); with the goal tasks' capped speed towards the local
+        # goal it walked within 10 M (P4)
+        "progress": RewardTermCfg("target_speed", 1.0, {"max_speed": 0.5}),
         **_gait_terms(),
         **default_penalties(),
     })
