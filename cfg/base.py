@@ -19,6 +19,7 @@ class SimCfg:
     njmax: int = 256  # constraint rows per world
     backend: str = "auto"  # warp (MuJoCo-Warp) | mujoco (MuJoCo C threads, CPU) | auto: warp on CUDA, else mujoco
     threads: int = 0  # MuJoCo C backend: worker threads (0: one per core)
+    cuda_graph: bool = True  # on CUDA (Warp backend): replay the whole env step as one CUDA graph
 
 
 @dataclass

@@ -159,17 +159,17 @@ class BatchedSim(StateViews):
         """The one CUDA stream torch and Warp share from here on, made torch's current stream.
 
         torch starts on the legacy default stream, which CUDA cannot capture into a graph (Warp
-        reports it as an "unknown stream"); Warp's own stream can be captured. Putting torch's
-        work on it too keeps the env's tensor ops and the captured physics ordered on one stream
-        with no event or host synchronisation between them. A non-default stream the caller
-        already made current is kept.
+        reports it as an "unknown stream"), and torch ≥ 2.12 refuses to capture on blocking
+        streams such as Warp's own. A non-blocking torch stream, handed to Warp, serves both: the
+        env's tensor ops and the physics stay ordered on one stream with no event or host
+        synchronisation between them, and either library can capture it. A non-default stream
+        the caller already made current is kept.
         """
         current = torch.cuda.current_stream(self.device)
-        if current.cuda_stream != 0:
-            return wp.stream_from_torch(current)
-        stream = wp.get_device(self.wp_device).stream
-        torch.cuda.set_stream(wp.stream_to_torch(stream))
-        return stream
+        if current.cuda_stream == 0:
+            current = torch.cuda.Stream(self.device)
+            torch.cuda.set_stream(current)
+        return wp.stream_from_torch(current)
 
     # ------------------------------------------------------------------ views
     def _bind_views(self) -> None:
@@ -227,6 +227,14 @@ class BatchedSim(StateViews):
         with self._scope():
             if not self.is_cuda:
                 self._physics_steps()
+            elif torch.cuda.is_current_stream_capturing():
+                # inside a capture of the whole env step (dexloco.cuda_graph): CUDA cannot launch a
+                # graph into a capture, so the kernels themselves are recorded, Warp told it is external
+                wp.capture_begin(stream=self._stream, external=True, force_module_load=False)
+                try:
+                    self._physics_steps()
+                finally:
+                    wp.capture_end(stream=self._stream)
             elif self._graph is None:
                 self._physics_steps()  # loads every kernel module before capture
                 with wp.ScopedCapture(stream=self._stream) as capture:

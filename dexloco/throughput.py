@@ -81,6 +81,15 @@ def _timed(fn, steps: int, device: torch.device) -> float:
     return time.perf_counter() - start
 
 
+def _as_graph(fn, device: torch.device):
+    """``fn`` captured as a CUDA graph (after one eager call); returns the replay."""
+    fn()
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph, stream=torch.cuda.current_stream(device), capture_error_mode="thread_local"):
+        fn()
+    return graph.replay
+
+
 def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: int, train_iterations: int,
             level: str = "hard", train_overrides: dict | None = None, env_overrides: dict | None = None) -> dict:
     from rsl_rl.runners import OnPolicyRunner
@@ -96,14 +105,18 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         torch.cuda.reset_peak_memory_stats(dev)
     sim.step()  # capture the graph outside the timing
     sim_time = _timed(sim.step, sim_steps, dev)
-    env.step(torch.zeros(num_envs, 12, device=dev))  # warm-up
+    for _ in range(5):  # warm-up, and on CUDA the env step's graph capture
+        env.step(torch.zeros(num_envs, 12, device=dev))
     actions = 0.3 * torch.randn(num_envs, 12, device=dev)
     env_time = _timed(lambda: env.step(actions), env_steps, dev)
     planner = base.command_manager
     planner_time = 0.0
     if planner.uses_planner:
-        ids = planner._slices[0]
-        planner_time = _timed(lambda: planner._replan(base, ids), env_steps, dev)
+        ids = planner.slot_ids(0)
+        replan = lambda: planner._replan(base, ids)  # noqa: E731
+        if base._graphed is not None and base._graphed.graph is not None:
+            replan = _as_graph(replan, dev)  # timed as the env step runs it: inside a graph
+        planner_time = _timed(replan, env_steps, dev)
     train_cfg = registry.make_train_cfg(task, train_overrides or {})
     runner = OnPolicyRunner(env, train_cfg, log_dir=None, device=str(dev))
     runner.learn(1)  # warm-up: allocations, first update
@@ -124,6 +137,7 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         "torch_peak_mem_gb": round(torch.cuda.max_memory_allocated(dev) / 2**30, 3) if dev.type == "cuda" else None,
         "solver_iterations": int(sim.mj_model.opt.iterations), "decimation": sim.decimation,
         "train_overrides": train_overrides or {}, "env_overrides": env_overrides or {},
+        "env_step_cuda_graph": base._graphed is not None and base._graphed.graph is not None,
         "torch_threads": torch.get_num_threads(),
         "versions": versions(),
     }

@@ -38,8 +38,9 @@ class Commands:
         self.local_rewarded = torch.zeros(n, dtype=torch.bool, device=dev)
         self.goal_age = torch.zeros(n, dtype=torch.long, device=dev)  # steps since the local goal was set
         self.max_age = max(1, int(round(planner_cfg.max_goal_age_s / env.dt)))
-        self._tick = 0
-        self._slices = [torch.arange(n, device=dev)[k::self.period] for k in range(self.period)]
+        # the stagger slot lives on the device, so a step captured as a CUDA graph moves it on
+        self._tick = torch.zeros((), dtype=torch.long, device=dev)
+        self._slot_base = torch.arange(0, n, self.period, device=dev)
         self._ahead = torch.tensor([planner.cfg.x[0] if planner.cfg.x else 0.5, 0.0], device=dev)
         self._default_h = float(sorted(planner.cfg.heights)[len(planner.cfg.heights) // 2])
 
@@ -87,13 +88,19 @@ class Commands:
         self.local_rewarded[ids] &= ~take
         self.goal_age[ids] = torch.where(take, torch.zeros_like(self.goal_age[ids]), self.goal_age[ids])
 
+    def slot_ids(self, tick: torch.Tensor | int) -> torch.Tensor:
+        """Envs the planner evaluates at stagger slot ``tick``: tick, tick + P, … (mod N).
+
+        Where P does not divide N the last index wraps onto an env of another slot, which is then
+        evaluated twice a period; keeping the count fixed keeps the step free of host decisions.
+        """
+        return (self._slot_base + tick) % len(self.goal_xy)
+
     def step(self, env) -> None:
         self.goal_age += 1
         if self.uses_planner:
-            ids = self._slices[self._tick % self.period]
-            if len(ids):
-                self._replan(env, ids)
-            self._tick += 1
+            self._replan(env, self.slot_ids(self._tick))
+            self._tick.copy_((self._tick + 1) % self.period)
 
     def global_distance(self, env) -> torch.Tensor:
         return (self.goal_xy - env.trunk_pos[:, :2]).norm(dim=1)

@@ -22,6 +22,7 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from dexloco import robot
+from dexloco.cuda_graph import GraphedStep
 from dexloco.rotations import euler_from_quat, quat_from_euler, quat_rotate_inverse
 from dexloco.sim import PoolSizes, torch_device
 from envs import terrain as T
@@ -143,6 +144,9 @@ class ConfinedEnv(VecEnv):
         self.nan_resets = torch.zeros((), dtype=torch.long, device=dev)
         self.level_ids = self.terrain.level_ids[: n].to(dev)
         self.common_step_counter = 0
+        # launch-bound on a GPU: ~850 small kernels a step besides the physics (docs/performance.md)
+        use_graph = cfg.sim.cuda_graph and self.backend == "warp" and self.device.type == "cuda"
+        self._graphed = GraphedStep(self, self._step_eager) if use_graph else None
 
         all_envs = torch.ones(n, dtype=torch.bool, device=dev)
         self._reset(all_envs)
@@ -161,6 +165,11 @@ class ConfinedEnv(VecEnv):
         return self._obs
 
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        if self._graphed is not None:
+            return self._graphed(actions)
+        return self._step_eager(actions)
+
+    def _step_eager(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         clip = self.cfg.action_clip
         self.last_actions = self.actions
         self.actions = actions.to(self.device).clamp(-clip, clip)
