@@ -82,7 +82,7 @@ class Progress:
         eta = elapsed / done_its * (self.total_it - it - 1)
         if self.max_seconds is not None:  # the run ends at max_minutes if that comes first
             eta = min(eta, max(self.max_seconds - elapsed, 0.0))
-        stats = {k: float(v) for k, v in self.env.episode_stats.values.items()}
+        stats = self.env.episode_stats.floats()
         ret, success = stats.get("Episode/return", 0.0), stats.get("Episode/success_rate", 0.0)
         levels = [stats.get(f"Episode/success_rate_{lv}", 0.0) for lv in ("easy", "medium", "hard")]
         print(f"[train] it {it + 1}/{self.total_it}  env_steps {self.env_steps:,}  {rate:,.0f} steps/s  "

@@ -312,6 +312,10 @@ class EpisodeStats:
         """Figure name -> running mean (a 0-d device tensor)."""
         return dict(zip(self.names, self._values.unbind(0)))
 
+    def floats(self) -> dict[str, float]:
+        """Figure name -> running mean, read from the device in one transfer."""
+        return dict(zip(self.names, self._values.tolist()))
+
     def update(self, values: dict[str, torch.Tensor], masks: dict[str, torch.Tensor]) -> None:
         """Blend in ``values[name]`` (N,) over the envs where ``masks[name]`` (N,) is True."""
         names = list(values)
