@@ -169,7 +169,11 @@ class BatchedSim(StateViews):
         if current.cuda_stream == 0:
             current = torch.cuda.Stream(self.device)
             torch.cuda.set_stream(current)
-        return wp.stream_from_torch(current)
+        stream = wp.stream_from_torch(current)
+        # Warp's default stream for the device too: with one stream, entering a Warp scope never
+        # makes one stream wait on another, a cross-stream event a capture could not contain
+        wp.get_device(self.wp_device).set_stream(stream, sync=True)
+        return stream
 
     # ------------------------------------------------------------------ views
     def _bind_views(self) -> None:
@@ -215,7 +219,7 @@ class BatchedSim(StateViews):
         stack = contextlib.ExitStack()
         stack.enter_context(wp.ScopedDevice(self.wp_device))
         if self._stream is not None:
-            stack.enter_context(wp.ScopedStream(self._stream))
+            stack.enter_context(wp.ScopedStream(self._stream, sync_enter=False))
         return stack
 
     def _physics_steps(self) -> None:
