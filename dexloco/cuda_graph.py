@@ -155,11 +155,15 @@ class GraphedStep:
         env = self.env
         self._actions = actions.detach().to(env.device).clone()
         before = tensor_slots(self._roots())
-        counter, obs_before = env.common_step_counter, env._obs
+        counter, obs_before, generator = env.common_step_counter, env._obs, env.generator
         try:
             graph = torch.cuda.CUDAGraph()
             if hasattr(graph, "register_generator_state"):
                 graph.register_generator_state(env.generator)
+            else:  # an older torch captures only its default generator: draw from it, seeded from ours
+                default = torch.cuda.default_generators[env.device.index]
+                default.manual_seed(int(torch.randint(2**62, (1,), generator=generator, device=env.device)))
+                env.generator = default
             with torch.cuda.graph(graph, stream=torch.cuda.current_stream(env.device), capture_error_mode="thread_local"):
                 obs, rewards, dones, extras = self.eager_step(self._actions)
                 names = list(extras["log"])
@@ -169,7 +173,7 @@ class GraphedStep:
         except Exception as err:  # noqa: BLE001 - any capture failure falls back to eager stepping
             for owner, key, old in before.values():
                 _put(owner, key, old)
-            env.common_step_counter, env._obs = counter, obs_before
+            env.common_step_counter, env._obs, env.generator = counter, obs_before, generator
             self.failed = f"{type(err).__name__}: {err}".splitlines()[0]
             print(f"[dexloco] the env step could not be captured as a CUDA graph ({self.failed}); stepping eagerly",
                   file=sys.stderr, flush=True)
