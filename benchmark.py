@@ -1,7 +1,7 @@
 """The paper's evaluation: success rate, collisions and time to goal on unseen terrains.
 
     python benchmark.py checkpoint=PATH [checkpoint=PATH2 ...] [envs_per_level=100] [trials=10] [levels=easy,medium,hard]
-                        [seed=0] [terrain=FILE.npz] [device=cuda] [batch=3000] [out=PATH.json]
+                        [seed=0] [terrain=FILE.npz] [device=cuda] [batch=3000] [actions=mean] [out=PATH.json]
 
 Protocol (as the paper): 100 easy, 100 medium and 100 hard terrains drawn from evaluation seeds
 (disjoint from every training seed), 10 trials each = 3000 trials, one episode per trial, no
@@ -19,6 +19,10 @@ progress.csv beside each checkpoint.
 
 merges earlier results (the same trials: same terrains, trials and seed) into one set of tables
 without running anything.
+
+``actions=sample`` draws each action from the policy's Gaussian instead of taking its mean (the
+protocol's ``mean``): a diagnostic for a policy that succeeds in training, where actions are
+sampled, but not in evaluation.
 """
 
 from __future__ import annotations
@@ -42,7 +46,8 @@ from dexloco.throughput import device_name
 from envs import terrain as T
 from rewards import terms
 
-OWNED = {"checkpoint", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "out"}
+OWNED = {"checkpoint", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "actions", "out"}
+ACTIONS = ("mean", "sample")
 
 
 def evaluation_terrain(envs_per_level: int, seed: int, file: str | None, levels: list[str]) -> T.Terrain:
@@ -60,13 +65,13 @@ def evaluation_terrain(envs_per_level: int, seed: int, file: str | None, levels:
 
 
 def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int, device: str, seed: int,
-               env_over: dict) -> dict[str, np.ndarray]:
+               env_over: dict, sample: bool = False) -> dict[str, np.ndarray]:
     """One episode per (terrain, trial); returns per-trial arrays in terrain-major order."""
     ids = torch.arange(terrain.num_envs).repeat_interleave(trials)
     cases = terrain.subset(ids)
     cfg = eval_env_cfg(run.env, {"num_envs": cases.num_envs, "seed": seed, **env_over})
     env = registry.make_env(task, cfg=cfg, device=device, terrain=cases)
-    policy, _ = make_policy(env, run, checkpoint, device)
+    policy, _ = make_policy(env, run, checkpoint, device, sample=sample)
     base = env.unwrapped
     n, dev = base.num_envs, base.device
     finished = torch.zeros(n, dtype=torch.bool, device=dev)
@@ -245,6 +250,9 @@ def main(argv: list[str]) -> int:
     seed = parse_int("seed", own.get("seed", "0"), 0)
     batch = parse_int("batch", own.get("batch", "3000"), 1)
     device = pick_device(own.get("device"))
+    actions = own.get("actions", "mean")
+    if actions not in ACTIONS:
+        raise UsageError(f"actions must be one of {', '.join(ACTIONS)}, got {actions!r}")
     loaded = [(path, *load_checkpoint(path)) for path in checkpoints]  # every input checked before any work
     levels = [lv for lv in own.get("levels", ",".join(T.LEVELS)).split(",") if lv]
     terrain = evaluation_terrain(envs_per_level, seed, own.get("terrain"), levels)
@@ -256,7 +264,8 @@ def main(argv: list[str]) -> int:
         parts = []
         for c0 in range(0, terrain.num_envs, per_chunk):
             chunk = terrain.subset(range(c0, min(terrain.num_envs, c0 + per_chunk)))
-            parts.append(run_trials(run.task, run, checkpoint, chunk, trials, device, seed, env_over))
+            parts.append(run_trials(run.task, run, checkpoint, chunk, trials, device, seed, env_over,
+                                    sample=actions == "sample"))
             done = min(terrain.num_envs, c0 + per_chunk)
             elapsed = time.perf_counter() - start
             eta = elapsed / done * (terrain.num_envs - done) + elapsed * (len(loaded) - k - 1) * terrain.num_envs / done
@@ -267,7 +276,7 @@ def main(argv: list[str]) -> int:
         results.append({
             "task": run.task, "checkpoint": str(path), "device": device_name(torch.device(device)),
             "command": command, "envs_per_level": envs_per_level if not own.get("terrain") else None,
-            "trials_per_terrain": trials, "seed": seed, "terrain": own.get("terrain") or f"eval seed {EVAL_SEED_OFFSET + seed}",
+            "trials_per_terrain": trials, "seed": seed, "actions": actions, "terrain": own.get("terrain") or f"eval seed {EVAL_SEED_OFFSET + seed}",
             "levels": summarise(merged),
             "convergence_steps": convergence_steps(*progress) if progress else None,
             "trained_env_steps": trained_steps(checkpoint, progress),

@@ -169,8 +169,9 @@ def eval_env_cfg(env_cfg: Any, overrides: dict[str, Any]) -> Any:
     return apply_overrides(env_cfg, {**fixed, **overrides})
 
 
-def make_policy(env, run: RunConfig, checkpoint: dict, device: str):
-    """The checkpoint's actor as a callable obs → actions (inference mode)."""
+def make_policy(env, run: RunConfig, checkpoint: dict, device: str, sample: bool = False):
+    """The checkpoint's actor as a callable obs → actions (inference mode): the Gaussian's mean,
+    or with ``sample`` a draw from it as in training."""
     from rsl_rl.runners import OnPolicyRunner
 
     runner = OnPolicyRunner(env, run.train.to_rsl_rl(), log_dir=None, device=device)
@@ -178,4 +179,7 @@ def make_policy(env, run: RunConfig, checkpoint: dict, device: str):
         runner.alg.load(checkpoint, None, True)
     except (RuntimeError, KeyError) as exc:
         raise UsageError(f"checkpoint does not fit the {run.task} policy: {str(exc).splitlines()[0]}") from None
-    return runner.get_inference_policy(device), runner
+    policy = runner.get_inference_policy(device)
+    if sample:
+        return (lambda obs: policy(obs, stochastic_output=True)), runner
+    return policy, runner

@@ -122,9 +122,10 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
     _, run_dir, _ = trained
     out = tmp_path / "bench.json"
     res = run("benchmark.py", f"checkpoint={run_dir / 'model_1.pt'}", "envs_per_level=2", "trials=1", f"out={out}",
-              "termination.episode_length_s=0.5")
+              "termination.episode_length_s=0.5", "actions=sample")
     assert res.returncode == 0, res.stderr[-2000:]
     data = json.loads(out.read_text())
+    assert data["actions"] == "sample"
     assert {"task", "checkpoint", "device", "command", "levels"} <= set(data)
     assert set(data["levels"]) == {"easy", "medium", "hard"}
     for level in data["levels"].values():
@@ -160,6 +161,7 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
     ("play.py", ["checkpoint=/nonexistent/model.pt"], "checkpoint not found"),
     ("benchmark.py", [], "checkpoint=PATH is required"),
     ("benchmark.py", ["tables="], "tables= needs at least one benchmark JSON"),
+    ("benchmark.py", ["checkpoint=model_1.pt", "actions=greedy"], "actions must be one of mean, sample"),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, script, args, message):
     before = tree(tmp_path)
