@@ -148,13 +148,10 @@ class GraphedStep:
         self.env.common_step_counter += 1
         return self._outputs()
 
-    def _roots(self) -> list[object]:
-        return [self.env]  # its hook lists lead to the managers
-
     def _capture(self, actions: torch.Tensor) -> bool:
         env = self.env
         self._actions = actions.detach().to(env.device).clone()
-        before = tensor_slots(self._roots())
+        before = tensor_slots([env])  # the env's hook lists lead to the managers' state
         counter, obs_before, generator = env.common_step_counter, env._obs, env.generator
         try:
             graph = torch.cuda.CUDAGraph()
@@ -169,7 +166,7 @@ class GraphedStep:
                 names = list(extras["log"])
                 log = torch.stack([extras["log"][k].float() for k in names])
                 time_outs = extras["time_outs"]
-                write_back(before, self._roots())
+                write_back(before, [env])
         except Exception as err:  # noqa: BLE001 - any capture failure falls back to eager stepping
             for owner, key, old in before.values():
                 _put(owner, key, old)
