@@ -85,7 +85,7 @@ def write_back(before: Slots, roots: Iterable[object]) -> int:
     memory with state that was not rebound (copying there would overwrite that state).
     """
     after = tensor_slots(roots)
-    rebound = []
+    rebound = []  # (owner, key, old, new, whether new is other memory than old)
     for slot, (owner, key, old) in before.items():
         cur = after.get(slot)
         if cur is None or cur[2] is old:
@@ -94,13 +94,13 @@ def write_back(before: Slots, roots: Iterable[object]) -> int:
         if new.shape != old.shape or new.dtype != old.dtype:
             raise RuntimeError(f"{_slot_name(owner, key)} changed from {tuple(old.shape)} {old.dtype} to "
                                f"{tuple(new.shape)} {new.dtype} in the step: it cannot be replayed as a graph")
-        rebound.append((owner, key, old, new))
-    moved = {(id(o), k) for o, k, old, new in rebound if not _same_view(old, new)}
-    live = {old.untyped_storage().data_ptr() for slot, (o, k, old) in before.items() if slot not in moved}
-    targets = {old.untyped_storage().data_ptr() for o, k, old, new in rebound}
+        rebound.append((owner, key, old, new, not _same_view(old, new)))
+    moved = {(id(o), k) for o, k, _, _, other in rebound if other}
+    live = {old.untyped_storage().data_ptr() for slot, (_, _, old) in before.items() if slot not in moved}
+    targets = {old.untyped_storage().data_ptr() for _, _, old, _, _ in rebound}
     copies = []
-    for owner, key, old, new in rebound:
-        if not _same_view(old, new):
+    for owner, key, old, new, other in rebound:
+        if other:
             if old.untyped_storage().data_ptr() in live:
                 raise RuntimeError(f"{_slot_name(owner, key)} shares memory with other state (a view into it) and "
                                    "was rebound in the step; write it in place so that a graph can replay it")
@@ -111,6 +111,12 @@ def write_back(before: Slots, roots: Iterable[object]) -> int:
     for old, source in copies:
         old.copy_(source)
     return len(copies)
+
+
+def capturing(graph: "torch.cuda.CUDAGraph", device: torch.device):
+    """Capture into ``graph`` on the current stream (the one torch and Warp share, see
+    :class:`dexloco.sim.BatchedSim`), in the thread-local mode Warp's external capture assumes."""
+    return torch.cuda.graph(graph, stream=torch.cuda.current_stream(device), capture_error_mode="thread_local")
 
 
 class GraphedStep:
@@ -161,7 +167,7 @@ class GraphedStep:
                 default = torch.cuda.default_generators[env.device.index]
                 default.manual_seed(int(torch.randint(2**62, (1,), generator=generator, device=env.device)))
                 env.generator = default
-            with torch.cuda.graph(graph, stream=torch.cuda.current_stream(env.device), capture_error_mode="thread_local"):
+            with capturing(graph, env.device):
                 obs, rewards, dones, extras = self.eager_step(self._actions)
                 names = list(extras["log"])
                 log = torch.stack([extras["log"][k].float() for k in names])
@@ -180,6 +186,11 @@ class GraphedStep:
         self._static = (obs, rewards, dones, time_outs, log, names)
         self._slots = list(before.values())
         return True
+
+    @property
+    def active(self) -> bool:
+        """Whether steps replay the captured graph."""
+        return self.graph is not None
 
     def _outputs(self):
         obs, rewards, dones, time_outs, log, names = self._static

@@ -83,9 +83,11 @@ def _timed(fn, steps: int, device: torch.device) -> float:
 
 def _as_graph(fn, device: torch.device):
     """``fn`` captured as a CUDA graph (after one eager call); returns the replay."""
+    from dexloco.cuda_graph import capturing
+
     fn()
     graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph, stream=torch.cuda.current_stream(device), capture_error_mode="thread_local"):
+    with capturing(graph, device):
         fn()
     return graph.replay
 
@@ -109,12 +111,13 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         env.step(torch.zeros(num_envs, 12, device=dev))
     actions = 0.3 * torch.randn(num_envs, 12, device=dev)
     env_time = _timed(lambda: env.step(actions), env_steps, dev)
+    graphed = base._graphed is not None and base._graphed.active
     planner = base.command_manager
     planner_time = 0.0
     if planner.uses_planner:
         ids = planner.slot_ids(0)
         replan = lambda: planner._replan(base, ids)  # noqa: E731
-        if base._graphed is not None and base._graphed.graph is not None:
+        if graphed:
             replan = _as_graph(replan, dev)  # timed as the env step runs it: inside a graph
         planner_time = _timed(replan, env_steps, dev)
     train_cfg = registry.make_train_cfg(task, train_overrides or {})
@@ -137,7 +140,7 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         "torch_peak_mem_gb": round(torch.cuda.max_memory_allocated(dev) / 2**30, 3) if dev.type == "cuda" else None,
         "solver_iterations": int(sim.mj_model.opt.iterations), "decimation": sim.decimation,
         "train_overrides": train_overrides or {}, "env_overrides": env_overrides or {},
-        "env_step_cuda_graph": base._graphed is not None and base._graphed.graph is not None,
+        "env_step_cuda_graph": graphed,
         "torch_threads": torch.get_num_threads(),
         "versions": versions(),
     }
