@@ -40,7 +40,7 @@ import torch
 from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry
 from dexloco.cli import (UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
-                         make_policy, parse_int, parse_kv, pick_device, run_main, split_overrides)
+                         make_policy, parse_int, parse_kv, pick_device, run_main, saved_env_steps, split_overrides)
 from dexloco.metrics import APPROACHES, PAPER, convergence_steps, read_progress
 from dexloco.throughput import device_name
 from envs import terrain as T
@@ -220,7 +220,7 @@ def output_path(value: str | None) -> Path:
 
 def trained_steps(checkpoint: dict, progress: tuple[np.ndarray, np.ndarray] | None) -> float | None:
     """The checkpoint's own count (resumes included); else the last progress row's."""
-    saved = (checkpoint.get("infos") or {}).get("env_steps")
+    saved = saved_env_steps(checkpoint)
     if saved is not None:
         return float(saved)
     return float(progress[0][-1]) if progress else None

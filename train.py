@@ -22,7 +22,7 @@ from rsl_rl.runners import OnPolicyRunner
 
 from dexloco import registry
 from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_json, load_checkpoint, parse_int,
-                         parse_kv, pick_device, run_main, split_overrides)
+                         parse_kv, pick_device, run_main, saved_env_steps, split_overrides)
 from dexloco.config import apply_overrides
 from dexloco.distributed import context_from_env, rank_device, rank_seeds
 from dexloco.managers import GoalCurriculum, find_manager
@@ -101,9 +101,9 @@ def trained_env_steps(checkpoint: dict, previous: RunConfig) -> int:
     """Env steps behind a checkpoint. One written before the count was saved is taken to have
     trained every iteration at its own run's batch size (true unless it was itself resumed
     with another one)."""
-    infos = checkpoint.get("infos") or {}
-    if "env_steps" in infos:
-        return int(infos["env_steps"])
+    saved = saved_env_steps(checkpoint)
+    if saved is not None:
+        return saved
     iterations = (checkpoint.get("iter") or 0) + 1
     return iterations * previous.train.num_steps_per_env * previous.env.num_envs * previous.world_size
 

@@ -162,6 +162,13 @@ def load_checkpoint(path: str) -> tuple[dict, RunConfig]:
     return data, RunConfig.from_json(run, str(p))
 
 
+def saved_env_steps(checkpoint: dict) -> int | None:
+    """The env steps a checkpoint says its policy trained on over all its runs (train.py writes
+    ``infos.env_steps``); None for one written before that count was kept."""
+    saved = (checkpoint.get("infos") or {}).get("env_steps")
+    return None if saved is None else int(saved)
+
+
 def eval_env_cfg(env_cfg: Any, overrides: dict[str, Any]) -> Any:
     """The trained env, made deterministic for evaluation: no observation noise, no randomisation,
     no goal curriculum (the final goal), plus the caller's overrides."""
