@@ -10,8 +10,9 @@ evaluates on your own terrains instead: a ``.npz`` with ``pyramids`` (E, 24, 6) 
 (x, y, z, l, w, h) per slot, ``mask`` (E, 24) bool and ``level`` (E,) names (see
 ``envs.terrain.Terrain.save``); every terrain runs ``trials`` times and results are grouped by
 level name. Besides success, collisions and time to goal, each level reports the mean progress
-(furthest trunk x beyond the start, capped at the goal's x, m) of all its trials. Writes JSON and Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and
-a bar chart PNG beside them: the paper's three tables (success, collisions, env steps), each of
+(furthest trunk x beyond the start, capped at the goal's x, m) of all its trials, and the
+collision count split by body group with the number of contacts that began. Writes JSON and
+Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and a bar chart PNG beside them: the paper's three tables (success, collisions, env steps), each of
 ours beside the paper's row. The env steps a run needed to converge are read from the
 progress.csv beside each checkpoint.
 
@@ -38,7 +39,7 @@ import numpy as np
 import torch
 
 from cfg.base import EVAL_SEED_OFFSET
-from dexloco import registry
+from dexloco import registry, robot
 from dexloco.cli import (UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
                          make_policy, parse_int, parse_kv, pick_device, run_main, saved_env_steps, split_overrides)
 from dexloco.metrics import APPROACHES, PAPER, convergence_steps, read_progress
@@ -48,6 +49,12 @@ from rewards import terms
 
 OWNED = {"checkpoint", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "actions", "out"}
 ACTIONS = ("mean", "sample")
+# Our collision count split by body group (per policy step, summed over the trial), and the
+# count nearest the authors' (trunk, thighs and calves, no hips): contacts that begin, so a calf
+# resting on a pyramid for a second counts once rather than 50 times.
+COLLISION_GROUPS = {"trunk": robot.part_columns((robot.TRUNK,)), "hips": robot.part_columns(robot.HIPS),
+                    "thighs": robot.part_columns(robot.THIGHS), "calves": robot.part_columns(robot.CALVES)}
+_AUTHORS_COLUMNS = robot.part_columns((robot.TRUNK, *robot.THIGHS, *robot.CALVES))
 
 
 def evaluation_terrain(envs_per_level: int, seed: int, file: str | None, levels: list[str]) -> T.Terrain:
@@ -77,6 +84,9 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
     finished = torch.zeros(n, dtype=torch.bool, device=dev)
     success = torch.zeros(n, dtype=torch.bool, device=dev)
     collisions = torch.zeros(n, device=dev)
+    by_group = torch.zeros(n, len(COLLISION_GROUPS), device=dev)
+    onsets = torch.zeros(n, device=dev)
+    was_touching = torch.zeros(n, len(_AUTHORS_COLUMNS), dtype=torch.bool, device=dev)
     duration = torch.zeros(n, device=dev)
     start_x, goal_x = float(cases.start_xy[0]), float(cases.goal_xy[0])
     furthest = torch.full((n,), start_x, device=dev)
@@ -88,6 +98,11 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
             furthest = torch.where(active, torch.maximum(furthest, base.trunk_pos[:, 0].clamp(max=goal_x)), furthest)
             obs, _, dones, _ = env.step(policy(obs))
             collisions += active * terms.collision(base)  # the reward's own count
+            by_group += active[:, None] * torch.stack(
+                [base.contacts[:, cols].sum(1) for cols in COLLISION_GROUPS.values()], 1)
+            touching = base.contacts[:, _AUTHORS_COLUMNS]
+            onsets += active * (touching & ~was_touching).sum(1)
+            was_touching = touching
             newly = dones & active
             success |= newly & base.success
             duration = torch.where(newly, torch.full_like(duration, (t + 1) * base.dt), duration)
@@ -96,6 +111,7 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
                 break
     base.sim.raise_on_overflow()
     return {"success": success.cpu().numpy(), "collisions": collisions.cpu().numpy(),
+            "collisions_by_group": by_group.cpu().numpy(), "collision_onsets": onsets.cpu().numpy(),
             "time_s": duration.cpu().numpy(), "progress_m": (furthest - start_x).cpu().numpy(),
             "level": np.array(cases.level)}
 
@@ -108,6 +124,9 @@ def summarise(trials: dict[str, np.ndarray]) -> dict:
         out[level] = {"success_rate": float(trials["success"][sel].mean()), "trials": int(sel.sum()),
                       "successes": int(ok.sum()),
                       "mean_collisions": float(trials["collisions"][ok].mean()) if ok.any() else None,
+                      "mean_collisions_by_group": ({g: float(trials["collisions_by_group"][ok, k].mean())
+                                                    for k, g in enumerate(COLLISION_GROUPS)} if ok.any() else None),
+                      "mean_collision_onsets": float(trials["collision_onsets"][ok].mean()) if ok.any() else None,
                       "mean_time_s": float(trials["time_s"][ok].mean()) if ok.any() else None,
                       "mean_progress_m": float(trials["progress_m"][sel].mean())}
     return out
@@ -147,7 +166,27 @@ def markdown(results: list[dict]) -> str:
     trials = "; ".join(f"{k}: {results[0]['levels'][k]['trials']} trials" for k in results[0]["levels"])
     return (f"Success rate ({trials})\n\n" + "\n".join(success)
             + "\n\nMean collision count over successful trials\n\n" + "\n".join(collisions)
-            + "\n\nTraining env steps (convergence: see dexloco.metrics.convergence_steps)\n\n" + "\n".join(steps) + "\n")
+            + "\n\nTraining env steps (convergence: see dexloco.metrics.convergence_steps)\n\n" + "\n".join(steps) + "\n"
+            + collision_breakdown(results))
+
+
+def collision_breakdown(results: list[dict]) -> str:
+    """Our collision count by body group, and the contacts begun; empty for results that predate them."""
+    rows = []
+    for r in results:
+        name = APPROACHES.get(r["task"], r["task"])
+        for level, lv in r["levels"].items():
+            groups, onsets = lv.get("mean_collisions_by_group"), lv.get("mean_collision_onsets")
+            if groups is not None:
+                rows.append(f"| {name} | {level} | " + " | ".join(_fmt(groups[g]) for g in COLLISION_GROUPS)
+                            + f" | {_fmt(lv['mean_collisions'])} | {_fmt(onsets)} |")
+    if not rows:
+        return ""
+    head = ("| approach | level | " + " | ".join(COLLISION_GROUPS) + " | all (the table above) "
+            "| contacts begun (trunk, thighs, calves) |\n| --- | --- |" + " --- |" * (len(COLLISION_GROUPS) + 2))
+    return ("\nOur collision count over successful trials by body group (body-steps in contact), and the number "
+            "of contacts that began (the authors count trunk, thigh and calf contacts, no hips)\n\n"
+            + head + "\n" + "\n".join(rows) + "\n")
 
 
 def bar_chart(results: list[dict], path: Path) -> None:

@@ -131,6 +131,7 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
     for level in data["levels"].values():
         assert 0.0 <= level["success_rate"] <= 1.0 and level["trials"] == 2
         assert "mean_collisions" in level and "mean_time_s" in level and level["mean_progress_m"] > -1.0
+        assert "mean_collisions_by_group" in level and "mean_collision_onsets" in level
     assert out.with_suffix(".md").is_file() and out.with_suffix(".png").stat().st_size > 5_000
     md = out.with_suffix(".md").read_text()
     assert "hierarchical dexterity (paper) | 96.8 % | 51.5 % | 39.4 %" in md and "collision" in md.lower()
@@ -150,6 +151,24 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
     res = run("benchmark.py", f"tables={out}", f"out={out}")
     assert res.returncode != 0 and "one of the tables= inputs" in res.stderr
     assert json.loads(out.read_text()) == data
+
+
+def test_benchmark_collision_breakdown_adds_up():
+    """Per-group means over successful trials sum to the total; failed trials stay out of them."""
+    import benchmark
+
+    groups = np.array([[2, 1, 3, 10], [0, 0, 0, 0], [4, 3, 1, 0]], dtype=np.float32)
+    trials = {"success": np.array([True, False, True]), "collisions": groups.sum(1),
+              "collisions_by_group": groups, "collision_onsets": np.array([3.0, 9.0, 1.0]),
+              "time_s": np.array([4.0, 0.0, 6.0]), "progress_m": np.array([3.5, 0.2, 3.5]),
+              "level": np.array(["easy", "easy", "easy"])}
+    easy = benchmark.summarise(trials)["easy"]
+    assert easy["mean_collisions_by_group"] == {"trunk": 3.0, "hips": 2.0, "thighs": 2.0, "calves": 5.0}
+    assert sum(easy["mean_collisions_by_group"].values()) == easy["mean_collisions"] == 12.0
+    assert easy["mean_collision_onsets"] == 2.0
+    md = benchmark.collision_breakdown([{"task": "confined_hier", "levels": {"easy": easy}}])
+    assert "| hierarchical dexterity | easy | 3.0 | 2.0 | 2.0 | 5.0 | 12.0 | 2.0 |" in md
+    assert benchmark.collision_breakdown([{"task": "confined_hier", "levels": {"easy": {"mean_collisions": 1.0}}}]) == ""
 
 
 @pytest.mark.parametrize("script,args,message", [
