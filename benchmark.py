@@ -86,7 +86,7 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
     collisions = torch.zeros(n, device=dev)
     by_group = torch.zeros(n, len(COLLISION_GROUPS), device=dev)
     onsets = torch.zeros(n, device=dev)
-    was_touching = torch.zeros(n, len(_AUTHORS_COLUMNS), dtype=torch.bool, device=dev)
+    was_touching = torch.zeros(n, len(robot.CONTACT_PARTS), dtype=torch.bool, device=dev)[:, _AUTHORS_COLUMNS]
     duration = torch.zeros(n, device=dev)
     start_x, goal_x = float(cases.start_xy[0]), float(cases.goal_xy[0])
     furthest = torch.full((n,), start_x, device=dev)

@@ -122,6 +122,9 @@ class CurriculumCfg:
     step: float = 0.2
     success_threshold: float = 0.4
     min_episodes: int = 4  # episodes at a distance before its success rate is judged
+    # the rate is over about the last `window` episodes (older ones fade out): with a cumulative
+    # count, an env that failed often at a distance stays there long after the policy has learnt it
+    window: int = 8
 
 
 @dataclass

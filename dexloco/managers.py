@@ -119,7 +119,8 @@ class GoalCurriculum(EnvWrapper):
     The goal sits ``distance`` metres ahead of the start (the paper's x_g), starting at
     ``start_distance``. After at least ``min_episodes`` episodes at one distance, an env whose
     success rate there exceeds ``success_threshold`` moves ``step`` metres further, up to the
-    terrain's own goal; its statistics then restart.
+    terrain's own goal; its statistics then restart. The rate counts about the last ``window``
+    episodes: beyond that many, both counts shrink by the same factor at each new episode.
     """
 
     def __init__(self, env, cfg) -> None:
@@ -129,6 +130,8 @@ class GoalCurriculum(EnvWrapper):
         start = torch.tensor(base.terrain.start_xy, device=dev)
         goal = torch.tensor(base.terrain.goal_xy, device=dev)
         max_distance = float((goal - start).norm())
+        if cfg.window < max(cfg.min_episodes, 1):
+            raise ValueError(f"curriculum.window must be >= curriculum.min_episodes ({cfg.min_episodes}), got {cfg.window}")
         if not 0 < cfg.start_distance <= max_distance:
             raise ValueError(f"curriculum.start_distance must be in (0, {max_distance:.2f}], got {cfg.start_distance}")
         for name, value in (("cur_cfg", cfg), ("_start", start), ("_direction", (goal - start) / max_distance),
@@ -158,6 +161,9 @@ class GoalCurriculum(EnvWrapper):
         c = self.cur_cfg
         self.episodes += finished.float()
         self.successes += (finished & success).float()
+        fade = (c.window / self.episodes.clamp(min=c.window)).where(finished, torch.ones_like(self.episodes))
+        self.episodes.mul_(fade)
+        self.successes.mul_(fade)
         rate = self.successes / self.episodes.clamp(min=1.0)
         promote = finished & (self.episodes >= c.min_episodes) & (rate > c.success_threshold)
         self.distance[:] = torch.where(promote, (self.distance + c.step).clamp(max=self.max_distance), self.distance)

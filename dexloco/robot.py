@@ -43,9 +43,17 @@ CONTACT_PARTS = (TRUNK, *HIPS, *THIGHS, *CALVES, *FEET)
 COLLISION_PARTS = (TRUNK, *HIPS, *THIGHS, *CALVES)  # contacts of these count as collisions
 
 
-def part_columns(parts: tuple[str, ...]) -> list[int]:
-    """Columns of the (N, len(CONTACT_PARTS)) contact flags that hold ``parts``."""
-    return [CONTACT_PARTS.index(p) for p in parts]
+def part_columns(parts: tuple[str, ...]) -> slice | list[int]:
+    """Columns of the (N, len(CONTACT_PARTS)) contact flags that hold ``parts``.
+
+    A slice where the columns are contiguous: indexing with a Python list builds an index tensor
+    on the host and copies it to the GPU, which a CUDA graph capture refuses and eager steps pay
+    for in every call.
+    """
+    cols = [CONTACT_PARTS.index(p) for p in parts]
+    if cols == list(range(cols[0], cols[0] + len(cols))):
+        return slice(cols[0], cols[0] + len(cols))
+    return cols
 
 
 # Robot geoms collide with the scene (contype 1) but not with each other (conaffinity 0).

@@ -34,6 +34,7 @@ CAPACITY_OVERFLOWS = (mjw.OverflowType.NEFC | mjw.OverflowType.BROADPHASE | mjw.
 
 
 MAX_SPEED = 1e3  # rad/s or m/s: no Go1 joint or trunk gets near it (motor limits ~30 rad/s)
+_SHARED_STREAMS: dict[tuple[int, int], "wp.Stream"] = {}  # (device index, CUDA handle) -> Warp's wrapper
 
 
 def diverged(qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
@@ -169,7 +170,14 @@ class BatchedSim(StateViews):
         if current.cuda_stream == 0:
             current = torch.cuda.Stream(self.device)
             torch.cuda.set_stream(current)
-        stream = wp.stream_from_torch(current)
+        # one Warp wrapper per stream for the process: a wrapper that is garbage-collected
+        # unregisters its handle from Warp, even while a newer wrapper of the same handle is in
+        # use, and Warp's next capture on it fails with "unknown stream" (seen on an H200 when a
+        # second sim was built after the first was dropped)
+        key = (current.device_index, current.cuda_stream)
+        stream = _SHARED_STREAMS.get(key)
+        if stream is None:
+            stream = _SHARED_STREAMS[key] = wp.stream_from_torch(current)
         # Warp's default stream for the device too: with one stream, entering a Warp scope never
         # makes one stream wait on another, a cross-stream event a capture could not contain
         wp.get_device(self.wp_device).set_stream(stream, sync=True)

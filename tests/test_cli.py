@@ -235,8 +235,8 @@ def test_throughput_benchmark_runs_on_cpu(tmp_path):
 
 @pytest.mark.parametrize("task", ["confined_e2e", "confined_hier", "confined_param"])
 def test_shipped_policies_replay_on_cpu(tmp_path, task):
-    """pretrained/<task> replays with play.py on a CPU machine; the trunk stays up, and the
-    policies that succeed on easy terrain (hierarchical, skills) head down the tunnel."""
+    """pretrained/<task> replays with play.py on a CPU machine; the trunk stays up, and every
+    shipped policy (each succeeds on most easy terrains) heads down the tunnel."""
     checkpoints = sorted((ROOT / "pretrained" / task).glob("model_*.pt"))
     assert checkpoints, f"pretrained/{task} holds no checkpoint"
     out = tmp_path / "play"
@@ -245,5 +245,4 @@ def test_shipped_policies_replay_on_cpu(tmp_path, task):
     assert res.returncode == 0, res.stderr[-2000:]
     trunk = np.load(out / "trajectory.npz")["trunk_pos"]
     assert len(trunk) == 150 and trunk[:, 2].min() > 0.1, "it stays on its feet for 3 s"
-    if task in ("confined_hier", "confined_param"):
-        assert trunk[-1, 0] - trunk[0, 0] > 0.5, "a policy that succeeds covers half a metre in 3 s"
+    assert trunk[-1, 0] - trunk[0, 0] > 0.5, "a policy that succeeds covers half a metre in 3 s"

@@ -7,8 +7,12 @@ stepping.
 
 from __future__ import annotations
 
+import traceback
+from pathlib import Path
+
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from dexloco import registry
 from dexloco.cuda_graph import GraphedStep, tensor_slots, write_back
@@ -19,6 +23,7 @@ class Holder:  # a stand-in for env state; its module is this project's
 
 
 Holder.__module__ = "dexloco.tests_holder"
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_write_back_reads_every_value_before_writing():
@@ -109,3 +114,43 @@ def test_failed_capture_puts_the_env_back_and_steps_eagerly(capsys):
     assert "stepping eagerly" in capsys.readouterr().err
     assert torch.equal(ref, got) and torch.equal(ref_state, got_state)
     assert base.common_step_counter == plain.unwrapped.common_step_counter == 6
+
+
+class _HostTraffic(TorchDispatchMode):
+    """Records ops that, on CUDA, copy host data to the device or read a value back to the host."""
+
+    HOST_OPS = {"lift_fresh", "lift_fresh_copy", "_local_scalar_dense", "nonzero", "masked_select", "unique_dim",
+                "_unique2"}
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.hits: list[str] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        name = func.__name__.split(".")[0]
+        moves = name == "_to_copy" and kwargs.get("device") is not None
+        if name in self.HOST_OPS or moves:
+            stack = traceback.extract_stack()
+            # a zero-copy torch view of a Warp array (wp.to_torch) is not a copy
+            if not any("/warp/" in f.filename for f in stack):
+                own = [f for f in stack if f.filename.startswith(str(ROOT)) and "/tests/" not in f.filename]
+                self.hits.append(f"{name} at " + (f"{own[-1].filename}:{own[-1].lineno}" if own else "?"))
+        return func(*args, **kwargs)
+
+
+@pytest.mark.parametrize("task", ["confined_hier", "confined_e2e", "confined_param"])
+def test_env_step_has_no_host_traffic(task):
+    """What a CUDA graph capture refuses (and eager steps pay a sync for): no tensor built from
+    host data, moved between devices or read back, in steps with resets and every manager on."""
+    env = registry.make_env(task, 8, "cpu", seed=3, **{**WARP, "termination.episode_length_s": 0.1})
+    gen = torch.Generator().manual_seed(2)
+    actions = [torch.randn(8, 12, generator=gen) for _ in range(9)]
+    for a in actions[:3]:
+        env.step(a)
+    spy = _HostTraffic()
+    with spy:
+        for a in actions[3:]:  # episodes of 5 steps: every env resets in here
+            env.step(a)
+    assert env.unwrapped.episode_length_buf.max() < 5
+    assert not spy.hits, "host traffic in the env step: " + "; ".join(sorted(set(spy.hits)))

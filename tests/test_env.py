@@ -131,6 +131,20 @@ def test_goal_curriculum_rule():
     assert env.distance.tolist() == pytest.approx([0.8, 0.8, 0.6, 0.6])
     assert env.episodes.tolist() == [0, 0, 4, 0], "promotion restarts the statistics"
 
+    # the rate is over the recent episodes: after 40 failures, five successes in a row promote
+    # (a cumulative count would need 27)
+    lagging = registry.make_env("confined_e2e", 1, "cpu", **{"domain_rand.enabled": False})
+    one = torch.tensor([True])
+    for _ in range(40):
+        lagging.update(one, torch.tensor([False]))
+    assert lagging.episodes.item() == pytest.approx(8.0) and lagging.successes.item() == 0.0
+    for k in range(5):
+        assert lagging.distance.item() == pytest.approx(0.6), f"promoted after {k} successes"
+        lagging.update(one, torch.tensor([True]))
+    assert lagging.distance.item() == pytest.approx(0.8)
+    with pytest.raises(ValueError, match="curriculum.window must be >= curriculum.min_episodes"):
+        registry.make_env("confined_e2e", 1, "cpu", **{"curriculum.window": 2})
+
     # a checkpoint's curriculum continues where it was: same envs as saved, or drawn from it
     state = env.state_dict()
     other = registry.make_env("confined_e2e", 4, "cpu", **{"domain_rand.enabled": False})
