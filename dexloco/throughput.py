@@ -149,12 +149,14 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
 
 
 def markdown(rows: list[dict]) -> str:
-    head = "| device | envs | sim env-steps/s | env steps/s | train steps/s | planner share | GPU mem (GB) |\n"
-    head += "| --- | --- | --- | --- | --- | --- | --- |\n"
+    head = ("| device | envs | sim env-steps/s | env steps/s | train steps/s | planner share | GPU mem (GB) "
+            "| env step as a CUDA graph |\n")
+    head += "| --- | --- | --- | --- | --- | --- | --- | --- |\n"
     for r in rows:
+        graphed = "yes" if r.get("env_step_cuda_graph") else "no"
         head += (f"| {r['device']} | {r['num_envs']} | {r['sim_steps_per_s']:,.0f} | {r['env_steps_per_s']:,.0f} | "
                  f"{r['train_steps_per_s']:,.0f} | {100 * r['planner_share_of_env_step']:.1f} % | "
-                 f"{r['gpu_mem_gb'] if r['gpu_mem_gb'] is not None else '-'} |\n")
+                 f"{r['gpu_mem_gb'] if r['gpu_mem_gb'] is not None else '-'} | {graphed} |\n")
     return head
 
 
