@@ -12,8 +12,9 @@ evaluates on your own terrains instead: a ``.npz`` with ``pyramids`` (E, 24, 6) 
 level name. Besides success, collisions and time to goal, each level reports the mean progress
 (furthest trunk x beyond the start, capped at the goal's x, m) of all its trials, and the
 collision count split by body group with the number of contacts that began. Writes JSON and
-Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and a bar chart PNG beside them: the paper's three tables (success, collisions, env steps), each of
-ours beside the paper's row. The env steps a run needed to converge are read from the
+Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and a bar chart PNG beside
+them: the paper's three tables (success, collisions, env steps), each of ours beside the
+paper's row. The env steps a run needed to converge are read from the
 progress.csv beside each checkpoint.
 
     python benchmark.py tables=A.json,B.json,C.json out=PATH.json
@@ -86,7 +87,8 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
     collisions = torch.zeros(n, device=dev)
     by_group = torch.zeros(n, len(COLLISION_GROUPS), device=dev)
     onsets = torch.zeros(n, device=dev)
-    was_touching = torch.zeros(n, len(robot.CONTACT_PARTS), dtype=torch.bool, device=dev)[:, _AUTHORS_COLUMNS]
+    authors = torch.as_tensor(_AUTHORS_COLUMNS, device=dev)  # not contiguous: one index tensor, made once
+    was_touching = torch.zeros(n, len(_AUTHORS_COLUMNS), dtype=torch.bool, device=dev)
     duration = torch.zeros(n, device=dev)
     start_x, goal_x = float(cases.start_xy[0]), float(cases.goal_xy[0])
     furthest = torch.full((n,), start_x, device=dev)
@@ -100,7 +102,7 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
             collisions += active * terms.collision(base)  # the reward's own count
             by_group += active[:, None] * torch.stack(
                 [base.contacts[:, cols].sum(1) for cols in COLLISION_GROUPS.values()], 1)
-            touching = base.contacts[:, _AUTHORS_COLUMNS]
+            touching = base.contacts[:, authors]
             onsets += active * (touching & ~was_touching).sum(1)
             was_touching = touching
             newly = dones & active

@@ -161,7 +161,7 @@ class GoalCurriculum(EnvWrapper):
         c = self.cur_cfg
         self.episodes += finished.float()
         self.successes += (finished & success).float()
-        fade = (c.window / self.episodes.clamp(min=c.window)).where(finished, torch.ones_like(self.episodes))
+        fade = c.window / self.episodes.clamp(min=c.window)  # 1 wherever no more than window episodes
         self.episodes.mul_(fade)
         self.successes.mul_(fade)
         rate = self.successes / self.episodes.clamp(min=1.0)
