@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
@@ -12,6 +14,7 @@ from dexloco.sim import BatchedSim, flat_floor_spec
 from envs import terrain as T
 
 FLAT_WORLDS = 8
+ROOT = Path(__file__).resolve().parents[1]  # the repository
 
 
 def standing_qpos(num: int, height: float = robot.STANDING_HEIGHT, x: float = 0.0, y: float = 0.0) -> torch.Tensor:

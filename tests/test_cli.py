@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from dexloco.metrics import convergence_steps
+from tests.conftest import ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["num_envs=8", "train.num_steps_per_env=8"]
 
 

@@ -8,7 +8,6 @@ stepping.
 from __future__ import annotations
 
 import traceback
-from pathlib import Path
 
 import pytest
 import torch
@@ -16,6 +15,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from dexloco import registry
 from dexloco.cuda_graph import GraphedStep, tensor_slots, write_back
+from tests.conftest import ROOT
 
 
 class Holder:  # a stand-in for env state; its module is this project's
@@ -23,7 +23,6 @@ class Holder:  # a stand-in for env state; its module is this project's
 
 
 Holder.__module__ = "dexloco.tests_holder"
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_write_back_reads_every_value_before_writing():

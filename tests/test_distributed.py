@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -15,8 +14,7 @@ from dexloco import registry
 from dexloco.cli import RunConfig
 from dexloco.distributed import DistContext, context_from_env, rank_seeds
 from envs.confined import terrain_for
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.conftest import ROOT
 
 
 def test_context_from_torchrun_variables():
