@@ -7,6 +7,11 @@ alone (CUDA graph on GPU), (2) ``env.step`` with random actions (physics, contac
 observations, rewards, planner, resets), (3) rsl-rl's ``OnPolicyRunner.learn`` (rollout + PPO
 update), and the planner's share of the env step. Timings synchronise the device only around
 each timed block. Prints a table and writes JSON rows with the device name and versions.
+
+    python -m dexloco.throughput --graph-parity 512 --out results/graph_parity.json
+
+checks instead that the env step replayed as a CUDA graph computes what eager steps compute
+(:func:`graph_parity`).
 """
 
 from __future__ import annotations
@@ -148,6 +153,49 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
     return row
 
 
+def graph_parity(task: str, num_envs: int, device: str, steps: int = 60, seed: int = 5) -> dict:
+    """How far the env step replayed as a CUDA graph drifts from eager stepping.
+
+    Three envs with one seed and one action sequence: one graphed, two eager. Observation noise
+    is off, so random draws happen only at resets, and envs that any of the three reset are left
+    out. The two eager runs give the floor: MuJoCo-Warp's atomic adds make GPU physics differ in
+    the last bits from run to run, and those bits grow over a rollout. A graph that replays the
+    step correctly lands near that floor; one that reads stale state lands far above it.
+    """
+    from dexloco import registry
+
+    def rollout(graph: bool) -> dict:
+        env = registry.make_env(task, num_envs, device, seed=seed, **{"observations.noise": False,
+                                                                     "sim.backend": "warp", "sim.cuda_graph": graph})
+        base = env.unwrapped
+        gen = torch.Generator(device=base.device).manual_seed(seed)
+        reset = torch.zeros(num_envs, dtype=torch.bool, device=base.device)
+        rewards = []
+        for _ in range(steps):
+            obs, rew, done, _ = env.step(0.3 * torch.randn(num_envs, 12, device=base.device, generator=gen))
+            reset |= done.bool()
+            rewards.append(rew.mean())
+        graphed = base._graphed
+        return {"trunk_pos": base.trunk_pos.clone(), "obs": obs["policy"].clone(), "reset": reset,
+                "reward_curve": torch.stack(rewards), "graph_active": bool(graphed is not None and graphed.active),
+                "graph_failed": graphed.failed if graphed is not None else None}
+
+    runs = {"graph": rollout(True), "eager_a": rollout(False), "eager_b": rollout(False)}
+    keep = ~(runs["graph"]["reset"] | runs["eager_a"]["reset"] | runs["eager_b"]["reset"])
+
+    def drift(a: dict, b: dict) -> dict:
+        pos = (a["trunk_pos"] - b["trunk_pos"])[keep].abs()
+        return {"trunk_pos_max_m": float(pos.max()) if keep.any() else None,
+                "trunk_pos_mean_m": float(pos.mean()) if keep.any() else None,
+                "policy_obs_max": float((a["obs"] - b["obs"])[keep].abs().max()) if keep.any() else None,
+                "mean_reward_max": float((a["reward_curve"] - b["reward_curve"]).abs().max())}
+
+    return {"task": task, "device": device_name(runs["graph"]["trunk_pos"].device), "num_envs": num_envs,
+            "steps": steps, "graph_active": runs["graph"]["graph_active"], "graph_failed": runs["graph"]["graph_failed"],
+            "envs_compared": int(keep.sum()), "graph_vs_eager": drift(runs["graph"], runs["eager_a"]),
+            "eager_vs_eager": drift(runs["eager_a"], runs["eager_b"]), "versions": versions()}
+
+
 def markdown(rows: list[dict]) -> str:
     head = ("| device | envs | sim env-steps/s | env steps/s | train steps/s | planner share | GPU mem (GB) "
             "| env step as a CUDA graph |\n")
@@ -170,6 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-iterations", type=int, default=3)
     parser.add_argument("--out", help="write the rows as JSON here (and a .md beside it)")
     parser.add_argument("--append", action="store_true", help="add the rows to an existing --out file")
+    parser.add_argument("--graph-parity", type=int, metavar="N",
+                        help="instead of timing: compare the graphed env step with eager steps at N envs")
     parser.add_argument("overrides", nargs="*", help="config overrides: env keys, or train.KEY for the runner")
     args = parser.parse_args(argv)
     if min(args.num_envs) < 1 or min(args.sim_steps, args.env_steps, args.train_iterations) < 1:
@@ -181,6 +231,16 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"overrides are key=value, got {word!r}")
         (train_over if key.startswith("train.") else env_over)[key.removeprefix("train.")] = value
     out = Path(args.out) if args.out else None
+    if args.graph_parity is not None:
+        if args.graph_parity < 1:
+            parser.error("--graph-parity needs a positive number of envs")
+        report = graph_parity(args.task, args.graph_parity, args.device, steps=args.env_steps)
+        text = json.dumps(report, indent=2) + "\n"
+        print(text, end="")
+        if out:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(text)
+        return 0
     earlier = json.loads(out.read_text()) if (out and args.append and out.exists()) else []
     rows: list[dict] = []
     start = time.perf_counter()

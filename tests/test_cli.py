@@ -233,6 +233,18 @@ def test_throughput_benchmark_runs_on_cpu(tmp_path):
     assert "| device |" in out.with_suffix(".md").read_text()
 
 
+def test_graph_parity_check_runs_on_cpu(tmp_path):
+    """On CPU no graph is captured and Warp's CPU physics is deterministic: all three runs agree."""
+    out = tmp_path / "parity.json"
+    res = subprocess.run([sys.executable, "-m", "dexloco.throughput", "--graph-parity", "8", "--env-steps", "6",
+                          "--device", "cpu", "--out", str(out)], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["graph_active"] is False and report["envs_compared"] > 0
+    for pair in ("graph_vs_eager", "eager_vs_eager"):
+        assert report[pair]["trunk_pos_max_m"] == 0.0 and report[pair]["mean_reward_max"] == 0.0
+
+
 @pytest.mark.parametrize("task", ["confined_e2e", "confined_hier", "confined_param"])
 def test_shipped_policies_replay_on_cpu(tmp_path, task):
     """pretrained/<task> replays with play.py on a CPU machine; the trunk stays up, and every
