@@ -312,6 +312,18 @@ class BatchedSim(StateViews):
         pool_over = self.nacon[0] > self._contact_world.shape[0]
         return world_over | pool_over
 
+    def pool_usage(self) -> dict[str, torch.Tensor]:
+        """What the last step used of the pools, as device scalars (no sync): contacts and broadphase
+        pairs over all worlds (the pooled ``nconmax × num_worlds``), and the most contacts and
+        constraint rows of any one world (``njmax`` bounds the rows of each)."""
+        ncon = self._contact_world.shape[0]
+        active = torch.arange(ncon, device=self.device) < self.nacon[0]
+        world = self._contact_world.long().clamp(0, self.num_worlds - 1)
+        per_world = torch.zeros(self.num_worlds, device=self.device, dtype=torch.long)
+        per_world.index_add_(0, world, active.long())
+        return {"contacts": self.nacon[0].long(), "broadphase_pairs": wp.to_torch(self.data.ncollision)[0].long(),
+                "max_contacts_one_world": per_world.max(), "max_rows_one_world": self.nefc.max().long()}
+
     def raise_on_overflow(self) -> None:
         """Synchronising check: raise with the count if any pool overflowed, then clear the flags."""
         over = self.overflowed_worlds()

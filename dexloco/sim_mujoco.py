@@ -176,7 +176,7 @@ class MujocoSim(StateViews):
                 for w in _OVERFLOW_WARNINGS:
                     d.warning[w].number = 0
             raise ContactOverflowError("MuJoCo's arena ran out of contact/constraint memory in some world; "
-                                       "raise the model's <size memory> (sim.njmax scales it)")
+                                       "give the scene a larger arena (MjSpec.memory; sim.njmax sizes only the Warp backend)")
 
     def contact_flags(self) -> torch.Tensor:
         return self._contacts

@@ -258,3 +258,13 @@ def test_shipped_policies_replay_on_cpu(tmp_path, task):
     trunk = np.load(out / "trajectory.npz")["trunk_pos"]
     assert len(trunk) == 150 and trunk[:, 2].min() > 0.1, "it stays on its feet for 3 s"
     assert trunk[-1, 0] - trunk[0, 0] > 0.5, "a policy that succeeds covers half a metre in 3 s"
+
+
+def test_pool_usage_reports_peaks_within_the_pools():
+    from dexloco.pool_usage import measure
+
+    row = measure("tumble", str(ROOT / "pretrained/confined_hier/model_2255.pt"), num_envs=4, steps=5, device="cpu")
+    assert 1 <= row["peak_contacts_one_world"] <= 4 * row["peak_contacts_per_world_pooled"]  # a Go1 lands on its feet
+    assert row["peak_broadphase_pairs_per_world_pooled"] >= row["peak_contacts_per_world_pooled"]
+    assert row["peak_constraint_rows_one_world"] >= 3 * row["peak_contacts_one_world"]  # condim 3: ≥ 3 rows each
+    assert row["nconmax_margin"] > 1 and row["njmax_margin"] > 1
