@@ -15,8 +15,11 @@ from dataclasses import dataclass, field
 @dataclass
 class SimCfg:
     decimation: int = 4  # policy at 50 Hz over 200 Hz physics
-    nconmax: int = 64  # contacts per world (a standing Go1 uses ~8)
-    njmax: int = 256  # constraint rows per world
+    # Sized from results/pool_usage.json (python -m dexloco.pool_usage, hard terrain): the pooled
+    # contacts and broadphase pairs peak at 16.5 per world (policy under ceilings), 3.9× below 64;
+    # one world's constraint rows at 73 (robots tumbling among pyramids), 3.5× below 256.
+    nconmax: int = 64  # contacts per world, pooled over all worlds (broadphase pairs count too)
+    njmax: int = 256  # constraint rows per world, each world on its own
     backend: str = "auto"  # warp (MuJoCo-Warp) | mujoco (MuJoCo C threads, CPU) | auto: warp on CUDA, else mujoco
     threads: int = 0  # MuJoCo C backend: worker threads (0: one per core)
     cuda_graph: bool = True  # on CUDA (Warp backend): replay the whole env step as one CUDA graph

@@ -51,8 +51,8 @@ class ContactOverflowError(RuntimeError):
 class PoolSizes:
     """Per-world capacity of MuJoCo-Warp's contact and constraint pools.
 
-    64 contacts / 256 constraint rows were measured ample for one Go1 among pyramids (a standing
-    robot uses about 8 contacts and 40 rows); overflow is still detected, never dropped silently.
+    The defaults are cfg.base.SimCfg's, sized from measured use (results/pool_usage.json); overflow
+    is still detected, never dropped silently.
     """
 
     nconmax: int = 64
