@@ -316,9 +316,7 @@ class BatchedSim(StateViews):
         """What the last step used of the pools, as device scalars (no sync): contacts and broadphase
         pairs over all worlds (the pooled ``nconmax × num_worlds``), and the most contacts and
         constraint rows of any one world (``njmax`` bounds the rows of each)."""
-        ncon = self._contact_world.shape[0]
-        active = torch.arange(ncon, device=self.device) < self.nacon[0]
-        world = self._contact_world.long().clamp(0, self.num_worlds - 1)
+        active, world = self._contact_slots()
         per_world = torch.zeros(self.num_worlds, device=self.device, dtype=torch.long)
         per_world.index_add_(0, world, active.long())
         return {"contacts": self.nacon[0].long(), "broadphase_pairs": wp.to_torch(self.data.ncollision)[0].long(),
@@ -337,15 +335,19 @@ class BatchedSim(StateViews):
         self.overflow.zero_()
 
     # ------------------------------------------------------------------ contacts
+    def _contact_slots(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Which slots of the pooled contact arrays hold a contact now, and each slot's world."""
+        active = torch.arange(self._contact_world.shape[0], device=self.device) < self.nacon[0]
+        return active, self._contact_world.long().clamp(0, self.num_worlds - 1)
+
     def contact_flags(self) -> torch.Tensor:
         """Boolean (N, len(robot.CONTACT_PARTS)): which robot parts touch the scene now.
 
         A part touches when one of its geoms has an active contact (penetration ≥ 0) with a
         geom of the world body (floor, ceiling, walls, pyramids). Computed on the device.
         """
-        ncon = self._contact_world.shape[0]
         nparts = len(robot.CONTACT_PARTS)
-        active = torch.arange(ncon, device=self.device) < self.nacon[0]
+        active, world = self._contact_slots()
         active &= self._contact_dist <= 0.0
         g0, g1 = self._contact_geom[:, 0].long(), self._contact_geom[:, 1].long()
         g0c, g1c = g0.clamp(min=0), g1.clamp(min=0)
@@ -353,7 +355,6 @@ class BatchedSim(StateViews):
         terr0, terr1 = self._terrain_geom[g0c], self._terrain_geom[g1c]
         robot_part = torch.where(terr0, part1, part0)
         valid = active & (g0 >= 0) & (g1 >= 0) & (terr0 ^ terr1) & (robot_part >= 0)
-        world = self._contact_world.long().clamp(0, self.num_worlds - 1)
         index = world * nparts + robot_part.clamp(min=0)
         counts = torch.zeros(self.num_worlds * nparts, device=self.device, dtype=torch.int32)
         counts.index_add_(0, index, valid.to(torch.int32))

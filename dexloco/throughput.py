@@ -184,11 +184,12 @@ def graph_parity(task: str, num_envs: int, device: str, steps: int = 60, seed: i
     keep = ~(runs["graph"]["reset"] | runs["eager_a"]["reset"] | runs["eager_b"]["reset"])
 
     def drift(a: dict, b: dict) -> dict:
+        reward = float((a["reward_curve"] - b["reward_curve"]).abs().max())
+        if not keep.any():
+            return {"trunk_pos_max_m": None, "trunk_pos_mean_m": None, "policy_obs_max": None, "mean_reward_max": reward}
         pos = (a["trunk_pos"] - b["trunk_pos"])[keep].abs()
-        return {"trunk_pos_max_m": float(pos.max()) if keep.any() else None,
-                "trunk_pos_mean_m": float(pos.mean()) if keep.any() else None,
-                "policy_obs_max": float((a["obs"] - b["obs"])[keep].abs().max()) if keep.any() else None,
-                "mean_reward_max": float((a["reward_curve"] - b["reward_curve"]).abs().max())}
+        return {"trunk_pos_max_m": float(pos.max()), "trunk_pos_mean_m": float(pos.mean()),
+                "policy_obs_max": float((a["obs"] - b["obs"])[keep].abs().max()), "mean_reward_max": reward}
 
     return {"task": task, "device": device_name(runs["graph"]["trunk_pos"].device), "num_envs": num_envs,
             "steps": steps, "graph_active": runs["graph"]["graph_active"], "graph_failed": runs["graph"]["graph_failed"],
