@@ -29,6 +29,12 @@ class UsageError(Exception):
     """Bad input from the command line: reported in one line, exit status 2."""
 
 
+def markdown_table(header: list[str], rows: list[list[object]]) -> str:
+    """A Markdown table, one line per row, each cell as given."""
+    lines = [header, ["---"] * len(header), *rows]
+    return "".join("| " + " | ".join(str(cell) for cell in line) + " |\n" for line in lines)
+
+
 def run_main(main) -> None:
     """Run ``main(argv)``; turn the expected failures into one line and a non-zero exit."""
     try:

@@ -71,15 +71,14 @@ def measure(regime: str, checkpoint: str, num_envs: int, steps: int, device: str
 
 
 def markdown(rows: list[dict]) -> str:
-    out = ("| regime | envs × steps | contacts / world (pooled peak) | broadphase pairs / world | "
-           "contacts, one world | constraint rows, one world | nconmax (margin) | njmax (margin) |\n")
-    out += "| --- | --- | --- | --- | --- | --- | --- | --- |\n"
-    for r in rows:
-        out += (f"| {r['regime']} | {r['num_envs']} × {r['steps']} | {r['peak_contacts_per_world_pooled']} | "
-                f"{r['peak_broadphase_pairs_per_world_pooled']} | {r['peak_contacts_one_world']} | "
-                f"{r['peak_constraint_rows_one_world']} | {r['nconmax']} ({r['nconmax_margin']}×) | "
-                f"{r['njmax']} ({r['njmax_margin']}×) |\n")
-    return out
+    from dexloco.cli import markdown_table
+
+    header = ["regime", "envs × steps", "contacts / world (pooled peak)", "broadphase pairs / world",
+              "contacts, one world", "constraint rows, one world", "nconmax (margin)", "njmax (margin)"]
+    return markdown_table(header, [
+        [r["regime"], f"{r['num_envs']} × {r['steps']}", r["peak_contacts_per_world_pooled"],
+         r["peak_broadphase_pairs_per_world_pooled"], r["peak_contacts_one_world"], r["peak_constraint_rows_one_world"],
+         f"{r['nconmax']} ({r['nconmax_margin']}×)", f"{r['njmax']} ({r['njmax_margin']}×)"] for r in rows])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -198,15 +198,15 @@ def graph_parity(task: str, num_envs: int, device: str, steps: int = 60, seed: i
 
 
 def markdown(rows: list[dict]) -> str:
-    head = ("| device | envs | sim env-steps/s | env steps/s | train steps/s | planner share | GPU mem (GB) "
-            "| env step as a CUDA graph |\n")
-    head += "| --- | --- | --- | --- | --- | --- | --- | --- |\n"
-    for r in rows:
-        graphed = "yes" if r.get("env_step_cuda_graph") else "no"
-        head += (f"| {r['device']} | {r['num_envs']} | {r['sim_steps_per_s']:,.0f} | {r['env_steps_per_s']:,.0f} | "
-                 f"{r['train_steps_per_s']:,.0f} | {100 * r['planner_share_of_env_step']:.1f} % | "
-                 f"{r['gpu_mem_gb'] if r['gpu_mem_gb'] is not None else '-'} | {graphed} |\n")
-    return head
+    from dexloco.cli import markdown_table
+
+    header = ["device", "envs", "sim env-steps/s", "env steps/s", "train steps/s", "planner share", "GPU mem (GB)",
+              "env step as a CUDA graph"]
+    return markdown_table(header, [
+        [r["device"], r["num_envs"], f"{r['sim_steps_per_s']:,.0f}", f"{r['env_steps_per_s']:,.0f}",
+         f"{r['train_steps_per_s']:,.0f}", f"{100 * r['planner_share_of_env_step']:.1f} %",
+         r["gpu_mem_gb"] if r["gpu_mem_gb"] is not None else "-", "yes" if r.get("env_step_cuda_graph") else "no"]
+        for r in rows])
 
 
 def main(argv: list[str] | None = None) -> int:
