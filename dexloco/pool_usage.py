@@ -24,6 +24,7 @@ import torch
 from cfg.base import EVAL_SEED_OFFSET, SimCfg
 
 REGIMES = ("policy", "random", "tumble")
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "pretrained" / "confined_hier" / "model_2255.pt"
 NO_FALL_END = {"termination.min_trunk_height": -1.0, "termination.min_up_z": -2.0}
 
 
@@ -82,8 +83,10 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from dexloco.cli import atomic_write_bytes, atomic_write_json
+
     parser = argparse.ArgumentParser(prog="python -m dexloco.pool_usage", description=__doc__.split("\n")[0])
-    parser.add_argument("--checkpoint", default="pretrained/confined_hier/model_2255.pt")
+    parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
     parser.add_argument("--regimes", nargs="+", default=list(REGIMES), choices=REGIMES)
     parser.add_argument("--num-envs", type=int, default=64)
     parser.add_argument("--steps", type=int, default=400)
@@ -103,9 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown(rows) + f"\nconfigured defaults: sim.nconmax={defaults.nconmax} sim.njmax={defaults.njmax}")
     if args.out:
         out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(rows, indent=2) + "\n")
-        out.with_suffix(".md").write_text(markdown(rows))
+        atomic_write_json(out, rows)
+        atomic_write_bytes(out.with_suffix(".md"), markdown(rows).encode())
     return 0
 
 

@@ -210,6 +210,8 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from dexloco.cli import atomic_write_bytes, atomic_write_json
+
     parser = argparse.ArgumentParser(prog="python -m dexloco.throughput", description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="confined_hier")
     parser.add_argument("--num-envs", type=int, nargs="+", default=[1024, 4096, 8192])
@@ -236,11 +238,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.graph_parity < 1:
             parser.error("--graph-parity needs a positive number of envs")
         report = graph_parity(args.task, args.graph_parity, args.device, steps=args.env_steps)
-        text = json.dumps(report, indent=2) + "\n"
-        print(text, end="")
+        print(json.dumps(report, indent=2))
         if out:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(text)
+            atomic_write_json(out, report)
         return 0
     earlier = json.loads(out.read_text()) if (out and args.append and out.exists()) else []
     rows: list[dict] = []
@@ -253,9 +253,8 @@ def main(argv: list[str] | None = None) -> int:
         print(markdown(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
         gc.collect()
         if out:  # after every size, so that a run cut short keeps what it measured
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(earlier + rows, indent=2) + "\n")
-            out.with_suffix(".md").write_text(markdown(earlier + rows))
+            atomic_write_json(out, earlier + rows)
+            atomic_write_bytes(out.with_suffix(".md"), markdown(earlier + rows).encode())
     print(markdown(rows))
     if out:
         print(f"wrote {out} and {out.with_suffix('.md')}")
