@@ -24,7 +24,7 @@ from dexloco import registry
 from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_json, load_checkpoint, parse_int,
                          parse_kv, pick_device, run_main, saved_env_steps, split_overrides)
 from dexloco.config import apply_overrides
-from dexloco.distributed import context_from_env, rank_device, rank_seeds
+from dexloco.distributed import any_rank, context_from_env, init_cpu_group, leave_group, rank_device, rank_seeds
 from dexloco.managers import GoalCurriculum, find_manager
 
 OWNED = {"task", "num_envs", "max_iterations", "max_minutes", "seed", "device", "run_name", "resume", "log_root"}
@@ -47,6 +47,15 @@ class CheckpointingRunner(OnPolicyRunner):
         super().__init__(env, train_cfg, log_dir=log_dir, device=device)
         self.run_config = run
 
+    def _configure_multi_gpu(self) -> None:
+        ctx = context_from_env()
+        if not (ctx.distributed and self.device == "cpu"):
+            super()._configure_multi_gpu()
+            return
+        self.is_distributed = True
+        self.gpu_world_size, self.gpu_global_rank, self.gpu_local_rank = ctx.world_size, ctx.rank, ctx.local_rank
+        self.cfg["multi_gpu"] = init_cpu_group(ctx)
+
     def save(self, path: str, infos: dict | None = None) -> None:
         saved = self.alg.save()
         saved["iter"] = self.current_learning_iteration
@@ -61,8 +70,9 @@ class Progress:
     """One line per iteration, and the same figures as a CSV row."""
 
     def __init__(self, env, steps_per_iteration: int, first_it: int, total_it: int, csv_path: Path | None,
-                 max_seconds: float | None = None, first_env_steps: int = 0) -> None:
+                 max_seconds: float | None = None, first_env_steps: int = 0, verbose: bool = True) -> None:
         self.max_seconds = max_seconds
+        self.verbose = verbose
         self.env = env.unwrapped
         self.steps_per_iteration = steps_per_iteration
         self.first_it, self.total_it = first_it, total_it
@@ -85,15 +95,17 @@ class Progress:
         stats = self.env.episode_stats.floats()
         ret, success = stats.get("Episode/return", 0.0), stats.get("Episode/success_rate", 0.0)
         levels = [stats.get(f"Episode/success_rate_{lv}", 0.0) for lv in ("easy", "medium", "hard")]
-        print(f"[train] it {it + 1}/{self.total_it}  env_steps {self.env_steps:,}  {rate:,.0f} steps/s  "
-              f"return {ret:.3f}  success {100 * success:.1f}%  ETA {_hms(eta)}", flush=True)
+        if self.verbose:
+            print(f"[train] it {it + 1}/{self.total_it}  env_steps {self.env_steps:,}  {rate:,.0f} steps/s  "
+                  f"return {ret:.3f}  success {100 * success:.1f}%  ETA {_hms(eta)}", flush=True)
         if runner.logger.writer is not None:
             runner.logger.writer.add_scalar("Perf/env_steps_per_s", rate, it)
         if self.csv_path is not None:
             with self.csv_path.open("a") as f:
                 f.write(f"{it},{self.env_steps},{elapsed:.2f},{rate:.1f},{ret:.5f},{success:.5f},"
                         + ",".join(f"{v:.5f}" for v in levels) + "\n")
-        if self.max_seconds is not None and elapsed >= self.max_seconds and it + 1 < self.total_it:
+        out_of_time = self.max_seconds is not None and elapsed >= self.max_seconds
+        if any_rank(out_of_time) and it + 1 < self.total_it:  # every rank stops at the same iteration
             raise TimeBudgetReached
 
 
@@ -211,18 +223,21 @@ def main(argv: list[str]) -> int:
               f" ({copied} earlier progress rows kept)")
     steps_per_it = train_cfg.num_steps_per_env * env_cfg.num_envs
     progress = Progress(env, steps_per_it * ctx.world_size, start_it, start_it + train_cfg.max_iterations,
-                        csv_path, max_seconds, first_env_steps=start_steps)
+                        csv_path, max_seconds, first_env_steps=start_steps, verbose=ctx.is_main)
     runner.iteration_callbacks.append(progress)
-    print(f"[train] task {task}: {env_cfg.num_envs} envs on {device}, {train_cfg.max_iterations} iterations "
-          f"of {steps_per_it:,} env steps; writing {run_dir}", flush=True)
+    say = print if ctx.is_main else (lambda *a, **k: None)  # one voice: rank 0 speaks for all ranks
+    say(f"[train] task {task}: {env_cfg.num_envs} envs on {device}, {train_cfg.max_iterations} iterations "
+        f"of {steps_per_it:,} env steps; writing {run_dir}", flush=True)
     try:
         runner.learn(train_cfg.max_iterations)
     except TimeBudgetReached:
         if run_dir is not None:
             runner.save(str(run_dir / f"model_{runner.current_learning_iteration}.pt"))
-        print(f"[train] max_minutes reached after iteration {runner.current_learning_iteration + 1}; saved")
+        say(f"[train] max_minutes reached after iteration {runner.current_learning_iteration + 1}; saved")
+    finally:
+        leave_group()
     env.unwrapped.sim.raise_on_overflow()
-    print(f"[train] done: {progress.env_steps:,} env steps; checkpoints in {run_dir}")
+    say(f"[train] done: {progress.env_steps:,} env steps; checkpoints in {run_dir}")
     return 0
 
 

@@ -6,6 +6,9 @@
 ``cuda:<LOCAL_RANK>`` with its own terrains. rsl-rl averages the gradients over ranks (NCCL).
 Terrain seeds are spread so that no two ranks share one and none reaches the evaluation seeds;
 rank 0 alone writes the run directory (config, events, progress, checkpoints).
+
+``device=cpu`` runs the ranks as CPU processes whose all-reduces go over gloo instead (a machine
+without GPUs, and the tests of this path).
 """
 
 from __future__ import annotations
@@ -57,8 +60,8 @@ def rank_seeds(seed: int, terrain_seed: int, ctx: DistContext) -> tuple[int, int
 
 
 def rank_device(ctx: DistContext, requested: str) -> str:
-    """rsl-rl requires cuda:<LOCAL_RANK> for each rank."""
-    if not ctx.distributed:
+    """cuda:<LOCAL_RANK> for each rank, as rsl-rl requires; ``cpu`` stays CPU (gloo)."""
+    if not ctx.distributed or requested == "cpu":
         return requested
     import torch
 
@@ -66,3 +69,37 @@ def rank_device(ctx: DistContext, requested: str) -> str:
         raise ValueError(f"torchrun rank {ctx.rank} needs cuda:{ctx.local_rank}, but this machine has "
                          f"{torch.cuda.device_count()} CUDA devices")
     return f"cuda:{ctx.local_rank}"
+
+
+def init_cpu_group(ctx: DistContext) -> dict[str, int]:
+    """Join the gloo process group of CPU ranks; returns rsl-rl's ``multi_gpu`` config.
+
+    rsl-rl's own set-up is NCCL on cuda:<LOCAL_RANK> only; its PPO all-reduces work unchanged
+    over gloo on CPU tensors."""
+    import torch.distributed as dist
+
+    dist.init_process_group(backend="gloo", rank=ctx.rank, world_size=ctx.world_size)
+    return {"global_rank": ctx.rank, "local_rank": ctx.local_rank, "world_size": ctx.world_size}
+
+
+def any_rank(flag: bool) -> bool:
+    """Whether ``flag`` is true on any rank (itself outside a process group). Decisions that end
+    the loop must be taken together: a rank that leaves alone leaves the others waiting in an
+    all-reduce."""
+    import torch
+    import torch.distributed as dist
+
+    if not (dist.is_available() and dist.is_initialized()):
+        return flag
+    device = "cuda" if dist.get_backend() == "nccl" else "cpu"  # nccl reduces only CUDA tensors
+    value = torch.tensor([int(flag)], device=device)
+    dist.all_reduce(value, op=dist.ReduceOp.MAX)
+    return bool(value.item())
+
+
+def leave_group() -> None:
+    """Destroy the process group, if any (torch warns about one left at exit)."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
