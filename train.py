@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import shlex
 import time
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 
@@ -70,9 +71,9 @@ class Progress:
     """One line per iteration, and the same figures as a CSV row."""
 
     def __init__(self, env, steps_per_iteration: int, first_it: int, total_it: int, csv_path: Path | None,
-                 max_seconds: float | None = None, first_env_steps: int = 0, verbose: bool = True) -> None:
+                 max_seconds: float | None = None, first_env_steps: int = 0, say: Callable = print) -> None:
         self.max_seconds = max_seconds
-        self.verbose = verbose
+        self.say = say
         self.env = env.unwrapped
         self.steps_per_iteration = steps_per_iteration
         self.first_it, self.total_it = first_it, total_it
@@ -95,17 +96,16 @@ class Progress:
         stats = self.env.episode_stats.floats()
         ret, success = stats.get("Episode/return", 0.0), stats.get("Episode/success_rate", 0.0)
         levels = [stats.get(f"Episode/success_rate_{lv}", 0.0) for lv in ("easy", "medium", "hard")]
-        if self.verbose:
-            print(f"[train] it {it + 1}/{self.total_it}  env_steps {self.env_steps:,}  {rate:,.0f} steps/s  "
-                  f"return {ret:.3f}  success {100 * success:.1f}%  ETA {_hms(eta)}", flush=True)
+        self.say(f"[train] it {it + 1}/{self.total_it}  env_steps {self.env_steps:,}  {rate:,.0f} steps/s  "
+                 f"return {ret:.3f}  success {100 * success:.1f}%  ETA {_hms(eta)}", flush=True)
         if runner.logger.writer is not None:
             runner.logger.writer.add_scalar("Perf/env_steps_per_s", rate, it)
         if self.csv_path is not None:
             with self.csv_path.open("a") as f:
                 f.write(f"{it},{self.env_steps},{elapsed:.2f},{rate:.1f},{ret:.5f},{success:.5f},"
                         + ",".join(f"{v:.5f}" for v in levels) + "\n")
-        out_of_time = self.max_seconds is not None and elapsed >= self.max_seconds
-        if any_rank(out_of_time) and it + 1 < self.total_it:  # every rank stops at the same iteration
+        # every rank has the same max_seconds and must stop at the same iteration
+        if self.max_seconds is not None and any_rank(elapsed >= self.max_seconds) and it + 1 < self.total_it:
             raise TimeBudgetReached
 
 
@@ -221,11 +221,11 @@ def main(argv: list[str]) -> int:
         copied = copy_history(Path(own["resume"]), csv_path, start_it) if csv_path is not None else 0
         print(f"[train] resumed from {own['resume']} at iteration {start_it} after {start_steps:,} env steps"
               f" ({copied} earlier progress rows kept)")
+    say = print if ctx.is_main else (lambda *a, **k: None)  # one voice: rank 0 speaks for all ranks
     steps_per_it = train_cfg.num_steps_per_env * env_cfg.num_envs
     progress = Progress(env, steps_per_it * ctx.world_size, start_it, start_it + train_cfg.max_iterations,
-                        csv_path, max_seconds, first_env_steps=start_steps, verbose=ctx.is_main)
+                        csv_path, max_seconds, first_env_steps=start_steps, say=say)
     runner.iteration_callbacks.append(progress)
-    say = print if ctx.is_main else (lambda *a, **k: None)  # one voice: rank 0 speaks for all ranks
     say(f"[train] task {task}: {env_cfg.num_envs} envs on {device}, {train_cfg.max_iterations} iterations "
         f"of {steps_per_it:,} env steps; writing {run_dir}", flush=True)
     try:
