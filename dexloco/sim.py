@@ -21,8 +21,7 @@ import numpy as np
 import torch
 import warp as wp
 
-wp.config.quiet = True
-wp.config.log_level = wp.LOG_WARNING  # no line per loaded kernel module
+from dexloco.streams import warp_device, warp_stream  # first: it quiets Warp before mujoco_warp initialises it
 
 import mujoco_warp as mjw  # noqa: E402
 
@@ -34,7 +33,6 @@ CAPACITY_OVERFLOWS = (mjw.OverflowType.NEFC | mjw.OverflowType.BROADPHASE | mjw.
 
 
 MAX_SPEED = 1e3  # rad/s or m/s: no Go1 joint or trunk gets near it (motor limits ~30 rad/s)
-_SHARED_STREAMS: dict[tuple[int, int], "wp.Stream"] = {}  # (device index, CUDA handle) -> Warp's wrapper
 
 
 def diverged(qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
@@ -73,10 +71,6 @@ def torch_device(device: str) -> torch.device:
     elif dev.type != "cpu":
         raise ValueError(f"unsupported device {device!r}: use 'cpu', 'cuda' or 'cuda:N'")
     return dev
-
-
-def _warp_device(dev: torch.device) -> str:
-    return "cpu" if dev.type == "cpu" else f"cuda:{dev.index}"
 
 
 class StateViews:
@@ -135,7 +129,7 @@ class BatchedSim(StateViews):
             raise ValueError(f"decimation must be >= 1, got {decimation}")
         wp.init()
         self.device = torch_device(device)
-        self.wp_device = _warp_device(self.device)
+        self.wp_device = warp_device(self.device)
         self.mj_model = mj_model
         self.num_worlds = num_worlds
         self.decimation = decimation
@@ -170,14 +164,7 @@ class BatchedSim(StateViews):
         if current.cuda_stream == 0:
             current = torch.cuda.Stream(self.device)
             torch.cuda.set_stream(current)
-        # one Warp wrapper per stream for the process: a wrapper that is garbage-collected
-        # unregisters its handle from Warp, even while a newer wrapper of the same handle is in
-        # use, and Warp's next capture on it fails with "unknown stream" (seen on an H200 when a
-        # second sim was built after the first was dropped)
-        key = (current.device_index, current.cuda_stream)
-        stream = _SHARED_STREAMS.get(key)
-        if stream is None:
-            stream = _SHARED_STREAMS[key] = wp.stream_from_torch(current)
+        stream = warp_stream(current)
         # Warp's default stream for the device too: with one stream, entering a Warp scope never
         # makes one stream wait on another, a cross-stream event a capture could not contain
         wp.get_device(self.wp_device).set_stream(stream, sync=True)

@@ -32,6 +32,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import warp as wp
+
+from dexloco.streams import current_warp_stream, warp_device
 
 LEVEL_COLUMNS = {"easy": 2, "medium": 3, "hard": 4}
 LEVELS = tuple(LEVEL_COLUMNS)
@@ -48,6 +51,41 @@ WALL_Y = 1.0
 START_XY = (-1.75, 0.0)
 GOAL_XY = (1.75, 0.0)
 FIELDS = ("x", "y", "z", "l", "w", "h")
+
+
+@wp.kernel
+def _surfaces_kernel(pyramids: wp.array3d(dtype=wp.float32), mask: wp.array2d(dtype=wp.bool),
+                     env_ids: wp.array(dtype=wp.int64), xy: wp.array3d(dtype=wp.float32), ceiling_z: wp.float32,
+                     wall_y: wp.float32, out: wp.array3d(dtype=wp.float32)):
+    """Floor and ceiling height at one query point: each layer's largest pyramid protrusion
+    |h|·(1 − max(|dx|/(l/2), |dy|/(w/2))), floor up from 0 and ceiling down from ``ceiling_z``;
+    solid (both ``ceiling_z``) inside a side wall.
+
+    One thread per (env, point) reading its env's 24 slots: the torch version broadcast every
+    point against every slot and wrote ~10 temporaries of K·P·24 floats per query, which made
+    the planner's replan 7 % of a graphed env step on an H200."""
+    k, p = wp.tid()
+    e = env_ids[k]
+    x = xy[k, p, 0]
+    y = xy[k, p, 1]
+    floor_rise = float(0.0)
+    ceiling_rise = float(0.0)
+    for s in range(MAX_PYRAMIDS):
+        if mask[e, s]:
+            dx = wp.abs(x - pyramids[e, s, 0]) / (0.5 * pyramids[e, s, 3])
+            dy = wp.abs(y - pyramids[e, s, 1]) / (0.5 * pyramids[e, s, 4])
+            rise = wp.abs(pyramids[e, s, 5]) * wp.max(1.0 - wp.max(dx, dy), 0.0)
+            if s < SLOTS_PER_LAYER:
+                floor_rise = wp.max(floor_rise, rise)
+            else:
+                ceiling_rise = wp.max(ceiling_rise, rise)
+    floor = floor_rise
+    ceiling = ceiling_z - ceiling_rise
+    if wp.abs(y) >= wall_y:
+        floor = ceiling_z
+        ceiling = ceiling_z
+    out[k, p, 0] = floor
+    out[k, p, 1] = ceiling
 
 
 @dataclass
@@ -146,46 +184,37 @@ class Terrain:
             self._cache[key] = (self.pyramids.to(device), self.mask.to(device))
         return self._cache[key]
 
-    def _pyramid_heights(self, env_ids: torch.Tensor, xy: torch.Tensor, layers: slice) -> torch.Tensor:
-        """Largest pyramid protrusion |h|·(1 − max(|dx|/a, |dy|/b)) at xy per layer, (K, P, L)."""
-        pyr, mask = self._on(xy.device)
-        sl = slice(layers.start * SLOTS_PER_LAYER, layers.stop * SLOTS_PER_LAYER)
-        p = pyr[env_ids, sl]  # (K, 12 L, 6)
-        m = mask[env_ids, sl]
-        dx = (xy[:, :, None, 0] - p[:, None, :, 0]).abs() / (0.5 * p[:, None, :, 3])
-        dy = (xy[:, :, None, 1] - p[:, None, :, 1]).abs() / (0.5 * p[:, None, :, 4])
-        rise = p[:, None, :, 5].abs() * (1.0 - torch.maximum(dx, dy)).clamp(min=0.0)
-        rise = rise.masked_fill(~m[:, None, :], 0.0)
-        return rise.unflatten(2, (-1, SLOTS_PER_LAYER)).amax(dim=3)
-
-    def _check_query(self, env_ids, xy) -> tuple[torch.Tensor, torch.Tensor]:
+    def _surfaces(self, env_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
+        """Floor and ceiling height at ``xy`` (K, P, 2) of envs ``env_ids`` (K,), (K, P, 2)."""
         xy = torch.as_tensor(xy, dtype=torch.float32)
         env_ids = torch.as_tensor(env_ids, dtype=torch.long, device=xy.device)
         if xy.ndim != 3 or xy.shape[-1] != 2 or xy.shape[0] != env_ids.shape[0]:
             raise ValueError(f"xy must be (len(env_ids), P, 2), got {tuple(xy.shape)} for {env_ids.shape[0]} envs")
-        return env_ids, xy
-
-    def _solid_where_wall(self, xy: torch.Tensor, height: torch.Tensor) -> torch.Tensor:
-        return height.masked_fill(xy[..., 1].abs() >= self.wall_y, self.ceiling_z)
+        pyramids, mask = self._on(xy.device)
+        out = torch.empty(xy.shape, dtype=torch.float32, device=xy.device)
+        if out.numel():
+            wp.init()  # idempotent; the array wrappers below need Warp's runtime
+            wp.launch(_surfaces_kernel, dim=xy.shape[:2], device=warp_device(xy.device),
+                      stream=current_warp_stream(xy.device),
+                      inputs=[wp.from_torch(pyramids), wp.from_torch(mask), wp.from_torch(env_ids.contiguous()),
+                              wp.from_torch(xy.contiguous()), self.ceiling_z, self.wall_y],
+                      outputs=[wp.from_torch(out)])
+        return out
 
     def floor_height(self, env_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
         """Floor height (m) at world points ``xy`` (K, P, 2) of environments ``env_ids`` (K,) → (K, P).
 
         Inside a side wall (|y| ≥ wall_y) floor and ceiling both read ``ceiling_z``: solid.
         """
-        env_ids, xy = self._check_query(env_ids, xy)
-        return self._solid_where_wall(xy, self._pyramid_heights(env_ids, xy, slice(0, 1))[..., 0])
+        return self._surfaces(env_ids, xy)[..., 0]
 
     def ceiling_height(self, env_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
         """Ceiling height (m) at ``xy`` (K, P, 2) → (K, P); inside a wall it equals the floor."""
-        env_ids, xy = self._check_query(env_ids, xy)
-        return self._solid_where_wall(xy, self.ceiling_z - self._pyramid_heights(env_ids, xy, slice(1, 2))[..., 0])
+        return self._surfaces(env_ids, xy)[..., 1]
 
     def floor_and_ceiling(self, env_ids: torch.Tensor, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``floor_height`` and ``ceiling_height`` at the same points in one pass (half the kernels)."""
-        env_ids, xy = self._check_query(env_ids, xy)
-        rise = self._pyramid_heights(env_ids, xy, slice(0, 2))
-        both = self._solid_where_wall(xy[:, :, None], torch.stack([rise[..., 0], self.ceiling_z - rise[..., 1]], -1))
+        """``floor_height`` and ``ceiling_height`` at the same points, from one kernel launch."""
+        both = self._surfaces(env_ids, xy)
         return both[..., 0], both[..., 1]
 
     # ------------------------------------------------------------------ geometry

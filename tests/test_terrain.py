@@ -110,6 +110,29 @@ def test_heights_match_mujoco_ray_casts():
     assert max(errors) < 0.005
 
 
+def test_height_kernel_answers_as_the_broadcast_formula():
+    """The Warp kernel against the torch formula it replaced (the shipped policies trained on
+    that one): every point against every slot, masked, largest rise per layer, solid in walls."""
+    terrain = T.generate({"easy": 3, "medium": 3, "hard": 4}, seed=2)
+    gen = torch.Generator().manual_seed(0)
+    ids = torch.randint(0, terrain.num_envs, (40,), generator=gen)  # repeats, any order
+    xy = (torch.rand(40, 1, 2, generator=gen) * 2 - 1) * torch.tensor([1.6, 1.1])
+    xy = xy + 0.05 * torch.randn(1, 64, 2, generator=gen)  # (40, 64, 2), some points in the walls
+    p, m = terrain.pyramids[ids], terrain.mask[ids]
+    dx = (xy[:, :, None, 0] - p[:, None, :, 0]).abs() / (0.5 * p[:, None, :, 3])
+    dy = (xy[:, :, None, 1] - p[:, None, :, 1]).abs() / (0.5 * p[:, None, :, 4])
+    rise = (p[:, None, :, 5].abs() * (1.0 - torch.maximum(dx, dy)).clamp(min=0.0)).masked_fill(~m[:, None], 0.0)
+    rise = rise.unflatten(2, (2, T.SLOTS_PER_LAYER)).amax(dim=3)
+    wall = xy[..., 1].abs() >= terrain.wall_y
+    assert wall.any() and (rise > 0).any()
+    floor, ceiling = terrain.floor_and_ceiling(ids, xy.transpose(0, 1).contiguous().transpose(0, 1))  # strided
+    assert torch.equal(floor, rise[..., 0].masked_fill(wall, terrain.ceiling_z))
+    assert torch.equal(ceiling, (terrain.ceiling_z - rise[..., 1]).masked_fill(wall, terrain.ceiling_z))
+    assert terrain.floor_height(ids[:0], xy[:0]).shape == (0, 64)
+    with pytest.raises(ValueError, match="xy must be"):
+        terrain.floor_height(ids, xy[:, :, :1])
+
+
 def test_ball_rests_on_pyramid_face(ball_spec_factory):
     terrain = one_pyramid_terrain([(0, [0.2, 0.1, 0.0, 0.8, 0.7, 0.15]),
                                    (1, [-0.3, -0.2, 0.0, 0.7, 0.8, 0.2])], 2)

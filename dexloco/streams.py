@@ -1,0 +1,35 @@
+"""Warp as this project uses it: quiet, and one wrapper per torch CUDA stream, so that Warp's
+launches are ordered with torch's work (and captured with it in a CUDA graph)."""
+
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING  # no line per loaded kernel module
+
+# (device index, CUDA handle) -> Warp's wrapper. One per stream for the process: a wrapper that is
+# garbage-collected unregisters its handle from Warp, even while a newer wrapper of the same
+# handle is in use, and Warp's next capture on it fails with "unknown stream" (seen on an H200
+# when a second sim was built after the first was dropped).
+_WRAPPERS: dict[tuple[int, int], wp.Stream] = {}
+
+
+def warp_stream(stream: torch.cuda.Stream) -> wp.Stream:
+    """Warp's wrapper of a torch CUDA stream, made once and kept."""
+    key = (stream.device_index, stream.cuda_stream)
+    wrapper = _WRAPPERS.get(key)
+    if wrapper is None:
+        wrapper = _WRAPPERS[key] = wp.stream_from_torch(stream)
+    return wrapper
+
+
+def current_warp_stream(device: torch.device) -> wp.Stream | None:
+    """The wrapper of torch's current stream on a CUDA ``device``; None on CPU."""
+    return warp_stream(torch.cuda.current_stream(device)) if device.type == "cuda" else None
+
+
+def warp_device(device: torch.device) -> str:
+    """Warp's name of a torch device: "cpu" or "cuda:N"."""
+    return "cpu" if device.type == "cpu" else f"cuda:{device.index if device.index is not None else 0}"
