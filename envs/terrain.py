@@ -66,6 +66,10 @@ def _surfaces_kernel(pyramids: wp.array3d(dtype=wp.float32), mask: wp.array2d(dt
     the planner's replan 7 % of a graphed env step on an H200."""
     k, p = wp.tid()
     e = env_ids[k]
+    if e < wp.int64(0) or e >= wp.int64(pyramids.shape[0]):  # checked here: a host-side check would sync each step
+        out[k, p, 0] = wp.nan
+        out[k, p, 1] = wp.nan
+        return
     x = xy[k, p, 0]
     y = xy[k, p, 1]
     floor_rise = float(0.0)
@@ -204,7 +208,8 @@ class Terrain:
     def floor_height(self, env_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
         """Floor height (m) at world points ``xy`` (K, P, 2) of environments ``env_ids`` (K,) → (K, P).
 
-        Inside a side wall (|y| ≥ wall_y) floor and ceiling both read ``ceiling_z``: solid.
+        Inside a side wall (|y| ≥ wall_y) floor and ceiling both read ``ceiling_z``: solid. An env
+        id outside ``[0, num_envs)`` reads NaN.
         """
         return self._surfaces(env_ids, xy)[..., 0]
 

@@ -131,6 +131,8 @@ def test_height_kernel_answers_as_the_broadcast_formula():
     assert terrain.floor_height(ids[:0], xy[:0]).shape == (0, 64)
     with pytest.raises(ValueError, match="xy must be"):
         terrain.floor_height(ids, xy[:, :, :1])
+    outside = terrain.floor_and_ceiling(torch.tensor([-1, terrain.num_envs, 0]), xy[:3])
+    assert outside[0][:2].isnan().all() and outside[1][:2].isnan().all() and not outside[0][2].isnan().any()
 
 
 def test_ball_rests_on_pyramid_face(ball_spec_factory):
