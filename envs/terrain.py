@@ -182,10 +182,13 @@ class Terrain:
             raise ValueError(f"cannot read terrain file {path}: {exc}") from exc
 
     # ------------------------------------------------------------------ heights
-    def _on(self, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    def _on(self, device: torch.device) -> tuple[wp.array, wp.array]:
+        """Pyramids and mask on ``device`` as Warp arrays, made once per device (each wrapper keeps
+        its tensor alive) rather than on every query of the env step."""
         key = str(device)
         if key not in self._cache:
-            self._cache[key] = (self.pyramids.to(device), self.mask.to(device))
+            wp.init()  # idempotent; the wrappers need Warp's runtime
+            self._cache[key] = (wp.from_torch(self.pyramids.to(device)), wp.from_torch(self.mask.to(device)))
         return self._cache[key]
 
     def _surfaces(self, env_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
@@ -194,14 +197,13 @@ class Terrain:
         env_ids = torch.as_tensor(env_ids, dtype=torch.long, device=xy.device)
         if xy.ndim != 3 or xy.shape[-1] != 2 or xy.shape[0] != env_ids.shape[0]:
             raise ValueError(f"xy must be (len(env_ids), P, 2), got {tuple(xy.shape)} for {env_ids.shape[0]} envs")
-        pyramids, mask = self._on(xy.device)
         out = torch.empty(xy.shape, dtype=torch.float32, device=xy.device)
         if out.numel():
-            wp.init()  # idempotent; the array wrappers below need Warp's runtime
+            pyramids, mask = self._on(xy.device)
             wp.launch(_surfaces_kernel, dim=xy.shape[:2], device=warp_device(xy.device),
                       stream=current_warp_stream(xy.device),
-                      inputs=[wp.from_torch(pyramids), wp.from_torch(mask), wp.from_torch(env_ids.contiguous()),
-                              wp.from_torch(xy.contiguous()), self.ceiling_z, self.wall_y],
+                      inputs=[pyramids, mask, wp.from_torch(env_ids.contiguous()), wp.from_torch(xy.contiguous()),
+                              self.ceiling_z, self.wall_y],
                       outputs=[wp.from_torch(out)])
         return out
 
