@@ -12,7 +12,8 @@ Two ways to put a :class:`~envs.terrain.Terrain` into MuJoCo:
 MuJoCo re-centres each mesh on its centroid and turns it onto its principal axes
 (``mesh_pos``/``mesh_quat``); a slot's pose is therefore the pyramid's base centre composed with
 its own mesh's offset. Geoms of the world body are static in MuJoCo-Warp (their world poses are
-computed once when the data is made), so writing a slot also writes ``geom_xpos``/``geom_xmat``.
+computed once when the data is made), so writing a slot also writes ``geom_xpos`` and the
+orientation (``geom_xmat`` up to MuJoCo-Warp 4.0, ``geom_xquat`` from 4.1).
 """
 
 from __future__ import annotations
@@ -190,10 +191,14 @@ class PyramidSlots:
         put("geom_aabb", self.aabb[e])
         put("geom_rbound", self.rbound[e])
         xpos = sim.data_field("geom_xpos")
-        xmat = sim.data_field("geom_xmat")
         xpos[rows, cols] = torch.as_tensor(self.pos[e], device=dev, dtype=xpos.dtype)
-        xmat[rows, cols] = torch.as_tensor(_quat_to_mat(self.quat[e]), device=dev, dtype=xmat.dtype).view(
-            len(e), MAX_PYRAMIDS, 3, 3)
+        if hasattr(sim.data, "geom_xquat"):  # MuJoCo-Warp 4.1 keeps geom frames as quaternions
+            xquat = sim.data_field("geom_xquat")
+            xquat[rows, cols] = torch.as_tensor(self.quat[e], device=dev, dtype=xquat.dtype)
+        else:
+            xmat = sim.data_field("geom_xmat")
+            xmat[rows, cols] = torch.as_tensor(_quat_to_mat(self.quat[e]), device=dev, dtype=xmat.dtype).view(
+                len(e), MAX_PYRAMIDS, 3, 3)
 
 
 def build_batched_sim(terrain: Terrain, num_worlds: int | None = None, device: str = "cpu",
