@@ -1,4 +1,4 @@
-"""The reactive sampling-based pose planner of the hierarchical approach, batched in torch.
+"""The reactive sampling-based pose planner of the hierarchical approach, batched on the device.
 
 A fixed set of candidate torso poses (x, y, h, roll, pitch, yaw) is laid out in a yaw-aligned
 frame — the robot's own, as in the paper, or one facing the goal (``planner.frame``) — with x, y,
@@ -14,7 +14,9 @@ ceiling intrusion), ties broken by the same score, so the robot still heads for 
 The sample points of every candidate are fixed in the local frame, so the terrain is read once
 per replan on a local grid (``grid_resolution``) and each sample point looks up its nearest grid
 cell through an index computed at construction. Candidates that differ only in height share
-their footprint: the lowest and highest admissible trunk heights are computed once per shape.
+their footprint. The penetration of every (env, candidate) is one Warp kernel, one thread per
+(env, shape), in place of a dozen torch gathers, reductions and clamps, each a small launch inside
+the graphed env step (docs/performance.md); the scoring and the choice stay in torch.
 """
 
 from __future__ import annotations
@@ -23,11 +25,43 @@ import itertools
 import math
 
 import torch
+import warp as wp
 
 from dexloco.rotations import euler_matrix, rotate_xy, wrap_angle
+from dexloco.streams import current_warp_stream, warp_device
 from envs.terrain import Terrain
 
 POSE_FIELDS = ("x", "y", "h", "roll", "pitch", "yaw")
+
+
+@wp.kernel
+def _penetration_kernel(floor: wp.array2d(dtype=wp.float32), ceiling: wp.array2d(dtype=wp.float32),
+                        bottom_idx: wp.array2d(dtype=wp.int64), bottom_off: wp.array2d(dtype=wp.float32),
+                        top_idx: wp.array2d(dtype=wp.int64), top_off: wp.array2d(dtype=wp.float32),
+                        shape_start: wp.array(dtype=wp.int32), by_shape: wp.array(dtype=wp.int32),
+                        height: wp.array(dtype=wp.float32), out: wp.array2d(dtype=wp.float32)):
+    """Penetration (m) of the candidates of shape u in env k: how far the torso box at height h
+    reaches below the floor (the highest floor sample less its bottom-face offset, minus h) plus
+    above the ceiling, each clamped at 0. One thread per (env, shape), so the band is found once
+    for all the shape's heights. The same float operations as the torch formula it replaced: the
+    result is bit for bit the same (max and min do not depend on order)."""
+    k, u = wp.tid()
+    first = shape_start[u]
+    last = shape_start[u + 1]
+    if wp.isnan(floor[k, 0]):  # the height kernel's answer for an env id outside the batch
+        for j in range(first, last):
+            out[k, by_shape[j]] = wp.nan
+        return
+    lowest = floor[k, bottom_idx[u, 0]] - bottom_off[u, 0]  # least trunk height clearing the floor
+    for s in range(1, bottom_idx.shape[1]):
+        lowest = wp.max(lowest, floor[k, bottom_idx[u, s]] - bottom_off[u, s])
+    highest = ceiling[k, top_idx[u, 0]] - top_off[u, 0]  # greatest trunk height under the ceiling
+    for s in range(1, top_idx.shape[1]):
+        highest = wp.min(highest, ceiling[k, top_idx[u, s]] - top_off[u, s])
+    for j in range(first, last):
+        c = by_shape[j]
+        h = height[c]
+        out[k, c] = wp.max(lowest - h, 0.0) + wp.max(h - highest, 0.0)
 
 
 def candidate_grid(cfg) -> torch.Tensor:
@@ -70,15 +104,11 @@ class ReactivePlanner:
         c = cand.cpu()
         # Height only lifts a pose: validity per "shape" (x, y, roll, pitch, yaw) gives the lowest
         # and highest admissible trunk height at once, and each candidate compares its own h.
-        shapes, self._shape_of = torch.unique(c[:, [0, 1, 3, 4, 5]], dim=0, return_inverse=True)
+        shapes, shape_of = torch.unique(c[:, [0, 1, 3, 4, 5]], dim=0, return_inverse=True)
         rot = euler_matrix(shapes[:, 2], shapes[:, 3], shapes[:, 4])  # (U, 3, 3)
         centre = torch.stack([shapes[:, 0], shapes[:, 1], torch.zeros(len(shapes))], -1)[:, None]
         bottom_pts = torch.einsum("uij,sj->usi", rot, bottom) + centre  # (U, S, 3), local frame, h = 0
         top_pts = torch.einsum("uij,sj->usi", rot, top) + centre
-        self._bottom_off = bottom_pts[..., 2].to(self.device)
-        self._top_off = top_pts[..., 2].to(self.device)
-        self._height = c[:, 2].to(self.device)
-        self._shape_of = self._shape_of.to(self.device)
         pts_xy = torch.cat([bottom_pts[..., :2], top_pts[..., :2]], 1)  # (U, 2S, 2)
         res = cfg.grid_resolution
         lo = pts_xy.reshape(-1, 2).min(0).values - res
@@ -92,8 +122,16 @@ class ReactivePlanner:
         iy = ((pts_xy[..., 1] - lo[1]) / res).round().long().clamp(0, nyg - 1)
         flat = ix * nyg + iy
         s = bottom.shape[0]
-        self._bottom_idx = flat[:, :s].to(self.device)
-        self._top_idx = flat[:, s:].to(self.device)
+        # The penetration kernel's inputs, wrapped once (each wrapper keeps its tensor alive):
+        # per shape the footprint samples' grid cells and face offsets; its candidates, listed
+        # shape by shape (by_shape[shape_start[u]:shape_start[u + 1]]); per candidate its h.
+        self._num_shapes = len(shapes)
+        by_shape = torch.argsort(shape_of, stable=True).int()
+        per_shape = torch.bincount(shape_of, minlength=len(shapes))
+        shape_start = torch.cat([torch.zeros(1, dtype=torch.long), per_shape.cumsum(0)]).int()
+        wp.init()  # idempotent; the wrappers need Warp's runtime
+        self._kernel_tables = [wp.from_torch(t.contiguous().to(self.device)) for t in (
+            flat[:, :s], bottom_pts[..., 2], flat[:, s:], top_pts[..., 2], shape_start, by_shape, c[:, 2])]
         self._pose_cost = (cfg.rotation_penalty * cand[:, 3:].abs().sum(-1)
                            + 1e-3 * (cand[:, 2] - cfg.preferred_height).abs()).to(self.device)
 
@@ -105,12 +143,13 @@ class ReactivePlanner:
         """Penetration (m) of every candidate, (K, C); 0 means the pose is valid."""
         grid = rotate_xy(self.grid_local.expand(len(env_ids), -1, -1), trunk_yaw) + trunk_xy[:, None]
         floor, ceiling = self.terrain.floor_and_ceiling(env_ids, grid)  # (K, G) each
-        lowest = (floor[:, self._bottom_idx] - self._bottom_off).amax(-1)  # (K, U): least trunk height
-        highest = (ceiling[:, self._top_idx] - self._top_off).amin(-1)  # (K, U): greatest trunk height
-        h = self._height
-        into_floor = (lowest[:, self._shape_of] - h).clamp(min=0)
-        into_ceiling = (h - highest[:, self._shape_of]).clamp(min=0)
-        return into_floor + into_ceiling
+        out = torch.empty(len(env_ids), self.num_candidates, dtype=torch.float32, device=self.device)
+        if out.numel():
+            wp.launch(_penetration_kernel, dim=(len(env_ids), self._num_shapes), device=warp_device(self.device),
+                      stream=current_warp_stream(self.device),
+                      inputs=[wp.from_torch(floor), wp.from_torch(ceiling), *self._kernel_tables],
+                      outputs=[wp.from_torch(out)])
+        return out
 
     def plan(self, env_ids: torch.Tensor, trunk_xy: torch.Tensor, trunk_yaw: torch.Tensor,
              goal_xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

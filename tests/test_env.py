@@ -7,12 +7,15 @@ from types import SimpleNamespace
 
 import pytest
 import torch
+import warp as wp
 from rsl_rl.runners import OnPolicyRunner
 
 from cfg.base import ConfinedEnvCfg, PlannerCfg, RewardTermCfg
 from dexloco import registry
 from dexloco.config import ConfigError, apply_overrides, from_dict, to_dict
 from dexloco.managers import DomainRandomization, GoalCurriculum
+from dexloco.rotations import rotate_xy
+from envs.terrain import generate
 from envs.observations import scan_points
 from planners.reactive import ReactivePlanner, candidate_grid
 from rewards import terms
@@ -202,6 +205,31 @@ def test_planner_lowers_under_low_ceiling():
     planner2 = ReactivePlanner(planner.cfg, open_terrain, "cpu")
     pen = planner2.validity(torch.tensor([0]), torch.tensor([[-1.0, 0.0]]), torch.tensor([0.0]))
     assert (pen == 0).all()
+
+
+def test_penetration_kernel_answers_as_the_torch_formula():
+    """The Warp kernel against the gathers and reductions it replaced (the shipped policies were
+    trained with those): bit for bit, for random poses in random terrains."""
+    terrain = generate({"easy": 2, "medium": 2, "hard": 2}, seed=3)
+    planner = ReactivePlanner(PlannerCfg(), terrain, "cpu")
+    gen = torch.Generator().manual_seed(1)
+    ids = torch.randint(0, terrain.num_envs, (24,), generator=gen)
+    xy = (torch.rand(24, 2, generator=gen) * 2 - 1) * torch.tensor([1.6, 0.9])
+    yaw = (torch.rand(24, generator=gen) * 2 - 1) * math.pi
+    pen = planner.validity(ids, xy, yaw)
+    bottom_idx, bottom_off, top_idx, top_off, shape_start, by_shape, h = (wp.to_torch(a) for a in planner._kernel_tables)
+    shape_of = torch.empty(len(by_shape), dtype=torch.long)
+    shape_of[by_shape.long()] = torch.repeat_interleave(torch.arange(len(shape_start) - 1), shape_start.diff().long())
+    grid = rotate_xy(planner.grid_local.expand(len(ids), -1, -1), yaw) + xy[:, None]
+    floor, ceiling = terrain.floor_and_ceiling(ids, grid)
+    lowest = (floor[:, bottom_idx] - bottom_off).amax(-1)  # (K, shapes)
+    highest = (ceiling[:, top_idx] - top_off).amin(-1)
+    expected = (lowest[:, shape_of] - h).clamp(min=0) + (h - highest[:, shape_of]).clamp(min=0)
+    assert (expected > 0).any() and (expected == 0).any(), "the poses should include free and blocked ones"
+    assert torch.equal(pen, expected)
+    assert planner.validity(ids[:0], xy[:0], yaw[:0]).shape == (0, 1575)
+    outside = planner.validity(torch.tensor([-1, 0]), xy[:2], yaw[:2])
+    assert outside[0].isnan().all() and not outside[1].isnan().any()
 
 
 def test_candidate_grid_is_the_authors():
