@@ -15,8 +15,8 @@ from dexloco import registry
 from dexloco.config import ConfigError, apply_overrides, from_dict, to_dict
 from dexloco.managers import DomainRandomization, GoalCurriculum
 from dexloco.rotations import rotate_xy
-from envs.terrain import generate
 from envs.observations import scan_points
+from envs.terrain import generate
 from planners.reactive import ReactivePlanner, candidate_grid
 from rewards import terms
 from tests.conftest import one_pyramid_terrain
