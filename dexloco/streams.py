@@ -3,6 +3,8 @@ launches are ordered with torch's work (and captured with it in a CUDA graph).""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import warp as wp
 
@@ -33,3 +35,18 @@ def current_warp_stream(device: torch.device) -> wp.Stream | None:
 def warp_device(device: torch.device) -> str:
     """Warp's name of a torch device: "cpu" or "cuda:N"."""
     return "cpu" if device.type == "cpu" else f"cuda:{device.index if device.index is not None else 0}"
+
+
+def warp_arrays(tensors: Sequence[torch.Tensor], device: torch.device) -> list[wp.array]:
+    """Zero-copy Warp views of ``tensors`` moved to ``device``, for tables a kernel reads on every
+    call: make them once and keep them (each view keeps its tensor alive)."""
+    wp.init()  # idempotent; the views need Warp's runtime
+    return [wp.from_torch(t.to(device).contiguous()) for t in tensors]
+
+
+def launch(kernel: wp.Kernel, dim: int | Sequence[int], device: torch.device, inputs: Sequence,
+           outputs: Sequence) -> None:
+    """``wp.launch`` on torch's current stream of ``device``: ordered with the torch work around it,
+    and captured with it when the env step is recorded as a CUDA graph."""
+    wp.launch(kernel, dim=dim, device=warp_device(device), stream=current_warp_stream(device),
+              inputs=inputs, outputs=outputs)

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from dexloco.streams import current_warp_stream, warp_device
+from dexloco.streams import launch, warp_arrays
 
 LEVEL_COLUMNS = {"easy": 2, "medium": 3, "hard": 4}
 LEVELS = tuple(LEVEL_COLUMNS)
@@ -187,8 +187,7 @@ class Terrain:
         its tensor alive) rather than on every query of the env step."""
         key = str(device)
         if key not in self._cache:
-            wp.init()  # idempotent; the wrappers need Warp's runtime
-            self._cache[key] = (wp.from_torch(self.pyramids.to(device)), wp.from_torch(self.mask.to(device)))
+            self._cache[key] = tuple(warp_arrays((self.pyramids, self.mask), device))
         return self._cache[key]
 
     def _surfaces(self, env_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:
@@ -200,11 +199,10 @@ class Terrain:
         out = torch.empty(xy.shape, dtype=torch.float32, device=xy.device)
         if out.numel():
             pyramids, mask = self._on(xy.device)
-            wp.launch(_surfaces_kernel, dim=xy.shape[:2], device=warp_device(xy.device),
-                      stream=current_warp_stream(xy.device),
-                      inputs=[pyramids, mask, wp.from_torch(env_ids.contiguous()), wp.from_torch(xy.contiguous()),
-                              self.ceiling_z, self.wall_y],
-                      outputs=[wp.from_torch(out)])
+            launch(_surfaces_kernel, xy.shape[:2], xy.device,
+                   inputs=[pyramids, mask, wp.from_torch(env_ids.contiguous()), wp.from_torch(xy.contiguous()),
+                           self.ceiling_z, self.wall_y],
+                   outputs=[wp.from_torch(out)])
         return out
 
     def floor_height(self, env_ids: torch.Tensor, xy: torch.Tensor) -> torch.Tensor:

@@ -28,7 +28,7 @@ import torch
 import warp as wp
 
 from dexloco.rotations import euler_matrix, rotate_xy, wrap_angle
-from dexloco.streams import current_warp_stream, warp_device
+from dexloco.streams import launch, warp_arrays
 from envs.terrain import Terrain
 
 POSE_FIELDS = ("x", "y", "h", "roll", "pitch", "yaw")
@@ -122,16 +122,15 @@ class ReactivePlanner:
         iy = ((pts_xy[..., 1] - lo[1]) / res).round().long().clamp(0, nyg - 1)
         flat = ix * nyg + iy
         s = bottom.shape[0]
-        # The penetration kernel's inputs, wrapped once (each wrapper keeps its tensor alive):
-        # per shape the footprint samples' grid cells and face offsets; its candidates, listed
-        # shape by shape (by_shape[shape_start[u]:shape_start[u + 1]]); per candidate its h.
+        # The penetration kernel's inputs, made once: per shape the footprint samples' grid cells
+        # and face offsets; its candidates, listed shape by shape
+        # (by_shape[shape_start[u]:shape_start[u + 1]]); per candidate its h.
         self._num_shapes = len(shapes)
         by_shape = torch.argsort(shape_of, stable=True).int()
         per_shape = torch.bincount(shape_of, minlength=len(shapes))
         shape_start = torch.cat([torch.zeros(1, dtype=torch.long), per_shape.cumsum(0)]).int()
-        wp.init()  # idempotent; the wrappers need Warp's runtime
-        self._kernel_tables = [wp.from_torch(t.contiguous().to(self.device)) for t in (
-            flat[:, :s], bottom_pts[..., 2], flat[:, s:], top_pts[..., 2], shape_start, by_shape, c[:, 2])]
+        self._kernel_tables = warp_arrays(
+            (flat[:, :s], bottom_pts[..., 2], flat[:, s:], top_pts[..., 2], shape_start, by_shape, c[:, 2]), self.device)
         self._pose_cost = (cfg.rotation_penalty * cand[:, 3:].abs().sum(-1)
                            + 1e-3 * (cand[:, 2] - cfg.preferred_height).abs()).to(self.device)
 
@@ -145,10 +144,9 @@ class ReactivePlanner:
         floor, ceiling = self.terrain.floor_and_ceiling(env_ids, grid)  # (K, G) each
         out = torch.empty(len(env_ids), self.num_candidates, dtype=torch.float32, device=self.device)
         if out.numel():
-            wp.launch(_penetration_kernel, dim=(len(env_ids), self._num_shapes), device=warp_device(self.device),
-                      stream=current_warp_stream(self.device),
-                      inputs=[wp.from_torch(floor), wp.from_torch(ceiling), *self._kernel_tables],
-                      outputs=[wp.from_torch(out)])
+            launch(_penetration_kernel, (len(env_ids), self._num_shapes), self.device,
+                   inputs=[wp.from_torch(floor), wp.from_torch(ceiling), *self._kernel_tables],
+                   outputs=[wp.from_torch(out)])
         return out
 
     def plan(self, env_ids: torch.Tensor, trunk_xy: torch.Tensor, trunk_yaw: torch.Tensor,
