@@ -261,9 +261,11 @@ def test_shipped_policies_replay_on_cpu(tmp_path, task):
 
 
 def test_pool_usage_reports_peaks_within_the_pools():
-    from dexloco.pool_usage import DEFAULT_CHECKPOINT, measure
+    from dexloco.pool_usage import measure, shipped_checkpoint
 
-    row = measure("tumble", str(DEFAULT_CHECKPOINT), num_envs=4, steps=5, device="cpu")
+    checkpoint = shipped_checkpoint()
+    assert checkpoint is not None and checkpoint.parent.name == "confined_hier"
+    row = measure("tumble", str(checkpoint), num_envs=4, steps=5, device="cpu")
     assert 1 <= row["peak_contacts_one_world"] <= 4 * row["peak_contacts_per_world_pooled"]  # a Go1 lands on its feet
     assert row["peak_broadphase_pairs_per_world_pooled"] >= row["peak_contacts_per_world_pooled"]
     assert row["peak_constraint_rows_one_world"] >= 3 * row["peak_contacts_one_world"]  # condim 3: ≥ 3 rows each
