@@ -23,6 +23,7 @@ from dexloco import registry
 from dexloco.config import ConfigError, apply_overrides, from_dict, to_dict
 
 CHECKPOINT_FORMAT = "dexloco-checkpoint-1"
+PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
 
 
 class UsageError(Exception):
@@ -166,6 +167,13 @@ def load_checkpoint(path: str) -> tuple[dict, RunConfig]:
             raise UsageError(f"checkpoint {p} carries no run config and there is no {side}")
         run = json.loads(side.read_text())
     return data, RunConfig.from_json(run, str(p))
+
+
+def shipped_checkpoint(task: str) -> Path | None:
+    """The policy shipped under pretrained/<task>/ (its latest model_<it>.pt), None if there is none.
+    Found by pattern, so that shipping a new checkpoint leaves no stale default behind."""
+    found = sorted((PRETRAINED / task).glob("model_*.pt"), key=lambda p: int(p.stem.split("_")[-1]))
+    return found[-1] if found else None
 
 
 def saved_env_steps(checkpoint: dict) -> int | None:

@@ -24,14 +24,6 @@ import torch
 from cfg.base import EVAL_SEED_OFFSET, SimCfg
 
 REGIMES = ("policy", "random", "tumble")
-PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
-
-
-def shipped_checkpoint(task: str = "confined_hier") -> Path | None:
-    """The policy shipped under pretrained/<task>/ (its latest model_<it>.pt), None if there is none.
-    Found by pattern so that shipping a new checkpoint does not leave a stale default here."""
-    found = sorted(PRETRAINED.joinpath(task).glob("model_*.pt"), key=lambda p: int(p.stem.split("_")[-1]))
-    return found[-1] if found else None
 NO_FALL_END = {"termination.min_trunk_height": -1.0, "termination.min_up_z": -2.0}
 
 
@@ -90,10 +82,10 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import atomic_write_bytes, atomic_write_json
+    from dexloco.cli import atomic_write_bytes, atomic_write_json, shipped_checkpoint
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.pool_usage", description=__doc__.split("\n")[0])
-    parser.add_argument("--checkpoint", default=str(shipped_checkpoint() or ""),
+    parser.add_argument("--checkpoint", default=str(shipped_checkpoint("confined_hier") or ""),
                         help="the policy of the 'policy' regime (default: the shipped confined_hier one)")
     parser.add_argument("--regimes", nargs="+", default=list(REGIMES), choices=REGIMES)
     parser.add_argument("--num-envs", type=int, default=64)

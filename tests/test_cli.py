@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from dexloco.cli import shipped_checkpoint
 from dexloco.metrics import convergence_steps
 from tests.conftest import ROOT
 
@@ -249,10 +250,10 @@ def test_graph_parity_check_runs_on_cpu(tmp_path):
 def test_shipped_policies_replay_on_cpu(tmp_path, task):
     """pretrained/<task> replays with play.py on a CPU machine; the trunk stays up, and every
     shipped policy (each succeeds on most easy terrains) heads down the tunnel."""
-    checkpoints = sorted((ROOT / "pretrained" / task).glob("model_*.pt"))
-    assert checkpoints, f"pretrained/{task} holds no checkpoint"
+    checkpoint = shipped_checkpoint(task)
+    assert checkpoint is not None, f"pretrained/{task} holds no checkpoint"
     out = tmp_path / "play"
-    res = run("play.py", f"checkpoint={checkpoints[-1]}", "steps=150", "level=easy", "video=false",
+    res = run("play.py", f"checkpoint={checkpoint}", "steps=150", "level=easy", "video=false",
               "device=cpu", f"out={out}")
     assert res.returncode == 0, res.stderr[-2000:]
     trunk = np.load(out / "trajectory.npz")["trunk_pos"]
@@ -261,10 +262,10 @@ def test_shipped_policies_replay_on_cpu(tmp_path, task):
 
 
 def test_pool_usage_reports_peaks_within_the_pools():
-    from dexloco.pool_usage import measure, shipped_checkpoint
+    from dexloco.pool_usage import measure
 
-    checkpoint = shipped_checkpoint()
-    assert checkpoint is not None and checkpoint.parent.name == "confined_hier"
+    checkpoint = shipped_checkpoint("confined_hier")
+    assert checkpoint is not None
     row = measure("tumble", str(checkpoint), num_envs=4, steps=5, device="cpu")
     assert 1 <= row["peak_contacts_one_world"] <= 4 * row["peak_contacts_per_world_pooled"]  # a Go1 lands on its feet
     assert row["peak_broadphase_pairs_per_world_pooled"] >= row["peak_contacts_per_world_pooled"]
