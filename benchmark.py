@@ -30,6 +30,7 @@ sampled, but not in evaluation.
 from __future__ import annotations
 
 import json
+import math
 import shlex
 import sys
 import time
@@ -41,7 +42,7 @@ import torch
 
 from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry, robot
-from dexloco.cli import (UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
+from dexloco.cli import (RunConfig, UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
                          make_policy, parse_int, parse_kv, pick_device, run_main, saved_env_steps, split_overrides)
 from dexloco.metrics import APPROACHES, PAPER, convergence_steps, read_progress
 from dexloco.throughput import device_name
@@ -259,6 +260,12 @@ def output_path(value: str | None) -> Path:
     return out
 
 
+def episode_iterations(run: RunConfig) -> int:
+    """Training iterations one full-length episode spans: a run's warm-up (read_progress)."""
+    policy_dt = robot.TIMESTEP * run.env.sim.decimation
+    return math.ceil(run.env.termination.episode_length_s / policy_dt / run.train.num_steps_per_env)
+
+
 def trained_steps(checkpoint: dict, progress: tuple[np.ndarray, np.ndarray] | None) -> float | None:
     """The checkpoint's own count (resumes included); else the last progress row's."""
     saved = saved_env_steps(checkpoint)
@@ -313,7 +320,7 @@ def main(argv: list[str]) -> int:
             print(f"[benchmark] {Path(path).name}: {done}/{terrain.num_envs} terrains × {trials} trials, "
                   f"ETA {eta:.0f} s", file=sys.stderr, flush=True)
         merged = {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
-        progress = read_progress(Path(path).parent / "progress.csv")
+        progress = read_progress(Path(path).parent / "progress.csv", warmup=episode_iterations(run))
         results.append({
             "task": run.task, "checkpoint": str(path), "device": device_name(torch.device(device)),
             "command": command, "envs_per_level": envs_per_level if not own.get("terrain") else None,

@@ -34,12 +34,15 @@ def convergence_steps(env_steps: np.ndarray, success: np.ndarray, window: int = 
     The per-iteration success rate is smoothed with a trailing running mean over ``window``
     iterations; its final level is the mean of the smoothed rate over the last ``final``
     iterations. Training has converged at the first iteration from which the smoothed rate stays
-    at or above ``fraction`` of that level to the end. Staying, not first touching: right after
-    a resume the first episodes to finish are the quick successes, and a spike there must not
-    count. None if the run never succeeded, or had not settled by its last iteration.
+    at or above ``fraction`` of that level to the end. Staying, not first touching: an early
+    spike must not count. Rows whose rate is NaN (a run's warm-up, see :func:`read_progress`)
+    are left out.
+    None if the run never succeeded, or had not settled by its last iteration.
     """
     env_steps = np.asarray(env_steps, dtype=float)
     success = np.asarray(success, dtype=float)
+    measured = ~np.isnan(success)
+    env_steps, success = env_steps[measured], success[measured]
     if len(success) == 0:
         return None
     kernel = np.ones(min(window, len(success)))
@@ -56,12 +59,25 @@ def convergence_steps(env_steps: np.ndarray, success: np.ndarray, window: int = 
     return float(env_steps[below[-1] + 1])
 
 
-def read_progress(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    """(env_steps, success_rate) columns of a train.py progress.csv, or None if absent/empty."""
+def read_progress(path: Path, warmup: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+    """(env_steps, success_rate) columns of a train.py progress.csv, or None if absent/empty.
+
+    The success rate of the first ``warmup`` iterations of every run in the file (the first
+    one's, and each resume's: its wall_s starts again below the row before) reads NaN. A run
+    resets every env at once, so until about one episode length has passed only the short
+    episodes, the falls, have finished, and the rate reads near 0 however good the policy is;
+    counted, those rows would look like a dip right after each resume.
+    """
     if not path.is_file():
         return None
     with path.open() as f:
         rows = list(csv.DictReader(f))
     if not rows:
         return None
-    return (np.array([float(r["env_steps"]) for r in rows]), np.array([float(r["success_rate"]) for r in rows]))
+    env_steps = np.array([float(r["env_steps"]) for r in rows])
+    success = np.array([float(r["success_rate"]) for r in rows])
+    wall = np.array([float(r["wall_s"]) for r in rows])
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(wall) < 0) + 1])
+    for start in starts:
+        success[start:start + warmup] = np.nan
+    return env_steps, success

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from dexloco.cli import shipped_checkpoint
-from dexloco.metrics import convergence_steps
+from dexloco.metrics import convergence_steps, read_progress
 from tests.conftest import ROOT
 
 SMALL = ["num_envs=8", "train.num_steps_per_env=8"]
@@ -218,6 +218,22 @@ def test_convergence_rule():
     assert convergence_steps(steps, spiky, window=5, fraction=0.95) == at
     collapsed = np.concatenate([np.full(90, 0.9), np.full(10, 0.3)])
     assert convergence_steps(steps, collapsed, window=5) is None, "not settled: it fell away at the end"
+
+
+def test_convergence_skips_each_runs_warmup(tmp_path):
+    """A resume resets every env: its first rows read 0 % until episodes finish, which is no dip."""
+    success = np.concatenate([np.linspace(0, 0.9, 100), np.full(100, 0.9)])
+    success[150:154] = 0.0  # the resumed run's first iterations
+    wall = np.concatenate([np.arange(1, 151), np.arange(1, 51)]) * 3.0
+    steps = np.arange(1, 201) * 1000.0
+    path = tmp_path / "progress.csv"
+    path.write_text("iteration,env_steps,wall_s,success_rate\n" + "".join(
+        f"{i},{n:.0f},{w:.2f},{r:.5f}\n" for i, (n, w, r) in enumerate(zip(steps, wall, success))))
+    read = read_progress(path, warmup=6)
+    assert np.isnan(read[1][[0, 5, 150, 155]]).all() and not np.isnan(read[1][[6, 149, 156]]).any()
+    at = convergence_steps(*read, window=5)
+    assert at is not None and at < 150_000, "converged before the resume, not just after it"
+    assert convergence_steps(*read_progress(path), window=5) > 150_000  # without the warm-up: the artifact
 
 
 def test_throughput_benchmark_runs_on_cpu(tmp_path):
