@@ -172,8 +172,8 @@ def load_checkpoint(path: str) -> tuple[dict, RunConfig]:
 def shipped_checkpoint(task: str) -> Path | None:
     """The policy shipped under pretrained/<task>/ (its latest model_<it>.pt), None if there is none.
     Found by pattern, so that shipping a new checkpoint leaves no stale default behind."""
-    found = sorted((PRETRAINED / task).glob("model_*.pt"), key=lambda p: int(p.stem.split("_")[-1]))
-    return found[-1] if found else None
+    found = [p for p in (PRETRAINED / task).glob("model_*.pt") if p.stem.removeprefix("model_").isdigit()]
+    return max(found, key=lambda p: int(p.stem.removeprefix("model_")), default=None)
 
 
 def saved_env_steps(checkpoint: dict) -> int | None:

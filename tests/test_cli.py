@@ -206,6 +206,16 @@ def test_corrupt_and_foreign_checkpoints(trained, tmp_path):
     assert not logs.exists()
 
 
+def test_shipped_checkpoint_is_the_latest_numbered_model(tmp_path, monkeypatch):
+    import dexloco.cli
+    monkeypatch.setattr(dexloco.cli, "PRETRAINED", tmp_path)
+    (tmp_path / "confined_hier").mkdir()
+    for name in ("model_99.pt", "model_1200.pt", "model_best.pt", "model_300.pt.tmp", "other_5000.pt"):
+        (tmp_path / "confined_hier" / name).touch()
+    assert shipped_checkpoint("confined_hier") == tmp_path / "confined_hier" / "model_1200.pt"
+    assert shipped_checkpoint("confined_e2e") is None
+
+
 def test_convergence_rule():
     steps = np.arange(1, 101) * 1000.0
     success = np.concatenate([np.linspace(0, 0.9, 50), np.full(50, 0.9)])
