@@ -11,7 +11,9 @@ evaluates on your own terrains instead: a ``.npz`` with ``pyramids`` (E, 24, 6) 
 ``envs.terrain.Terrain.save``); every terrain runs ``trials`` times and results are grouped by
 level name. Besides success, collisions and time to goal, each level reports the mean progress
 (furthest trunk x beyond the start, capped at the goal's x, m) of all its trials, and the
-collision count split by body group with the number of contacts that began. Writes JSON and
+collision count split by body group with the number of contacts that began. Success rate,
+collisions and contacts begun carry a standard error from resampling whole terrains (the
+trials of one terrain share its pyramids, so 10 of them are not 10 independent draws). Writes JSON and
 Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and a bar chart PNG beside
 them: the paper's three tables (success, collisions, env steps), each of ours beside the
 paper's row. The env steps a run needed to converge are read from the
@@ -44,7 +46,7 @@ from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry, robot
 from dexloco.cli import (RunConfig, UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
                          make_policy, parse_int, parse_kv, pick_device, run_main, saved_env_steps, split_overrides)
-from dexloco.metrics import APPROACHES, PAPER, convergence_steps, read_progress
+from dexloco.metrics import APPROACHES, PAPER, convergence_steps, read_progress, terrain_se
 from dexloco.throughput import device_name
 from envs import terrain as T
 from rewards import terms
@@ -119,11 +121,21 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
             "level": np.array(cases.level)}
 
 
-def summarise(trials: dict[str, np.ndarray]) -> dict:
+def summarise(trials: dict[str, np.ndarray], trials_per_terrain: int = 1) -> dict:
+    """Per-level figures of terrain-major per-trial arrays, with standard errors (terrain_se)."""
     out = {}
+    terrain_of = np.arange(len(trials["level"])) // trials_per_terrain
     for level in dict.fromkeys(trials["level"].tolist()):
         sel = trials["level"] == level
         ok = sel & trials["success"]
+        terrain = np.unique(terrain_of[sel], return_inverse=True)[1]
+
+        def per_terrain(values: np.ndarray) -> np.ndarray:
+            return np.bincount(terrain, weights=values[sel].astype(float))
+
+        tried, won = per_terrain(np.ones(len(sel))), per_terrain(trials["success"])
+        scraped = per_terrain(trials["collisions"] * trials["success"])
+        begun = per_terrain(trials["collision_onsets"] * trials["success"])
         out[level] = {"success_rate": float(trials["success"][sel].mean()), "trials": int(sel.sum()),
                       "successes": int(ok.sum()),
                       "mean_collisions": float(trials["collisions"][ok].mean()) if ok.any() else None,
@@ -131,12 +143,22 @@ def summarise(trials: dict[str, np.ndarray]) -> dict:
                                                     for k, g in enumerate(COLLISION_GROUPS)} if ok.any() else None),
                       "mean_collision_onsets": float(trials["collision_onsets"][ok].mean()) if ok.any() else None,
                       "mean_time_s": float(trials["time_s"][ok].mean()) if ok.any() else None,
-                      "mean_progress_m": float(trials["progress_m"][sel].mean())}
+                      "mean_progress_m": float(trials["progress_m"][sel].mean()),
+                      "terrains": len(tried),
+                      # per-terrain sums, in terrain order: two checkpoints on the same trials can be
+                      # compared terrain by terrain (terrain_se of the paired difference)
+                      "per_terrain": {"trials": tried.astype(int).tolist(), "successes": won.astype(int).tolist(),
+                                      "collisions": scraped.tolist(), "collision_onsets": begun.tolist()},
+                      "success_rate_se": terrain_se(won, tried),
+                      "mean_collisions_se": terrain_se(scraped, won),
+                      "mean_collision_onsets_se": terrain_se(begun, won)}
     return out
 
 
-def _fmt(v: float | None, scale: float = 1.0, unit: str = "") -> str:
-    return "–" if v is None else f"{scale * v:.1f}{unit}"
+def _fmt(v: float | None, scale: float = 1.0, unit: str = "", se: float | None = None) -> str:
+    if v is None:
+        return "–"
+    return f"{scale * v:.1f}" + ("" if se is None else f" ± {scale * se:.1f}") + unit
 
 
 def markdown(results: list[dict]) -> str:
@@ -152,6 +174,9 @@ def markdown(results: list[dict]) -> str:
     def row(label: str, cells) -> str:
         return f"| {label} | " + " | ".join(cells) + " |"
 
+    def ours(by_level: dict, key: str, scale: float = 1.0, unit: str = ""):
+        return (_fmt(by_level.get(k, {}).get(key), scale, unit, by_level.get(k, {}).get(f"{key}_se")) for k in levels)
+
     for r in results:
         name = APPROACHES.get(r["task"], r["task"])
         paper = PAPER.get(r["task"])
@@ -162,12 +187,13 @@ def markdown(results: list[dict]) -> str:
             collisions.append(row(label, (_fmt(coll.get(k)) for k in levels)))
             steps.append(row(label, (mega(paper["convergence_steps"]), "–")))
         label = f"**{name} (ours, {Path(r['checkpoint']).name})**"
-        lv = r["levels"]
-        success.append(row(label, (_fmt(lv.get(k, {}).get("success_rate"), 100, " %") for k in levels)))
-        collisions.append(row(label, (_fmt(lv.get(k, {}).get("mean_collisions")) for k in levels)))
+        success.append(row(label, ours(r["levels"], "success_rate", 100, " %")))
+        collisions.append(row(label, ours(r["levels"], "mean_collisions")))
         steps.append(row(label, (mega(r.get("convergence_steps")), mega(r.get("trained_env_steps")))))
     trials = "; ".join(f"{k}: {results[0]['levels'][k]['trials']} trials" for k in results[0]["levels"])
-    return (f"Success rate ({trials})\n\n" + "\n".join(success)
+    spread = ("; ours ± one standard error, resampling whole terrains"
+              if any("success_rate_se" in lv for r in results for lv in r["levels"].values()) else "")
+    return (f"Success rate ({trials}{spread})\n\n" + "\n".join(success)
             + "\n\nMean collision count over successful trials\n\n" + "\n".join(collisions)
             + "\n\nTraining env steps (convergence: see dexloco.metrics.convergence_steps)\n\n" + "\n".join(steps) + "\n"
             + collision_breakdown(results))
@@ -182,7 +208,7 @@ def collision_breakdown(results: list[dict]) -> str:
             groups, onsets = lv.get("mean_collisions_by_group"), lv.get("mean_collision_onsets")
             if groups is not None:
                 rows.append(f"| {name} | {level} | " + " | ".join(_fmt(groups[g]) for g in COLLISION_GROUPS)
-                            + f" | {_fmt(lv['mean_collisions'])} | {_fmt(onsets)} |")
+                            + f" | {_fmt(lv['mean_collisions'])} | {_fmt(onsets, se=lv.get('mean_collision_onsets_se'))} |")
     if not rows:
         return ""
     head = ("| approach | level | " + " | ".join(COLLISION_GROUPS) + " | all (the table above) "
@@ -325,7 +351,7 @@ def main(argv: list[str]) -> int:
             "task": run.task, "checkpoint": str(path), "device": device_name(torch.device(device)),
             "command": command, "envs_per_level": envs_per_level if not own.get("terrain") else None,
             "trials_per_terrain": trials, "seed": seed, "actions": actions, "terrain": own.get("terrain") or f"eval seed {EVAL_SEED_OFFSET + seed}",
-            "levels": summarise(merged),
+            "levels": summarise(merged, trials),
             "convergence_steps": convergence_steps(*progress) if progress else None,
             "trained_env_steps": trained_steps(checkpoint, progress),
             "wall_s": round(time.perf_counter() - start, 1),

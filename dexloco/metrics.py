@@ -3,7 +3,7 @@
 Success: the trunk comes within ``termination.goal_distance`` (d_g) of the global goal before
 the time limit. Collision count of a trial: the sum over its policy steps of the number of
 non-foot bodies (trunk, hips, thighs, calves) touching the terrain; reported as the mean over
-successful trials. Convergence: see :func:`convergence_steps`.
+successful trials. Convergence: see :func:`convergence_steps`; spread: :func:`terrain_se`.
 """
 
 from __future__ import annotations
@@ -81,3 +81,17 @@ def read_progress(path: Path, warmup: int = 0) -> tuple[np.ndarray, np.ndarray] 
     for start in starts:
         success[start:start + warmup] = np.nan
     return env_steps, success
+
+
+def terrain_se(totals: np.ndarray, counts: np.ndarray, draws: int = 2000) -> float | None:
+    """Standard error of sum(totals) / sum(counts), per-terrain sums, by resampling whole terrains.
+
+    The trials of one terrain share its pyramids and are not independent: with 10 trials on each
+    of 100 terrains the spread lies between that of 1000 draws and of 100, the nearer 100 the
+    more the terrain decides the outcome. None below two terrains with a count.
+    """
+    if np.count_nonzero(counts) < 2:
+        return None
+    pick = np.random.default_rng(0).integers(0, len(counts), (draws, len(counts)))
+    num, den = totals[pick].sum(1), counts[pick].sum(1)
+    return float(np.std(num[den > 0] / den[den > 0], ddof=1))

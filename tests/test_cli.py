@@ -168,8 +168,32 @@ def test_benchmark_collision_breakdown_adds_up():
     assert sum(easy["mean_collisions_by_group"].values()) == easy["mean_collisions"] == 12.0
     assert easy["mean_collision_onsets"] == 2.0
     md = benchmark.collision_breakdown([{"task": "confined_hier", "levels": {"easy": easy}}])
-    assert "| hierarchical dexterity | easy | 3.0 | 2.0 | 2.0 | 5.0 | 12.0 | 2.0 |" in md
+    assert "| hierarchical dexterity | easy | 3.0 | 2.0 | 2.0 | 5.0 | 12.0 | 2.0 ± " in md
     assert benchmark.collision_breakdown([{"task": "confined_hier", "levels": {"easy": {"mean_collisions": 1.0}}}]) == ""
+
+
+def test_benchmark_standard_errors_resample_whole_terrains():
+    """Trials of one terrain are correlated: the spread is that of 10 terrains, not 100 trials."""
+    import benchmark
+
+    won = np.repeat(np.arange(10) < 5, 10)  # 10 terrains x 10 trials, each terrain all or nothing
+    n = len(won)
+    trials = {"success": won, "collisions": np.full(n, 7.0), "collisions_by_group": np.zeros((n, 4)),
+              "collision_onsets": np.where(np.arange(n) < 10, 1.0, 3.0), "time_s": np.ones(n),
+              "progress_m": np.ones(n), "level": np.array(["hard"] * n)}
+    hard = benchmark.summarise(trials, trials_per_terrain=10)["hard"]
+    assert hard["terrains"] == 10 and hard["success_rate"] == 0.5
+    assert hard["per_terrain"]["successes"] == [10] * 5 + [0] * 5 and hard["per_terrain"]["trials"] == [10] * 10
+    assert hard["per_terrain"]["collisions"] == [70.0] * 5 + [0.0] * 5
+    assert 0.12 < hard["success_rate_se"] < 0.2  # sqrt(0.25 / 10) = 0.16; as 100 iid trials it would be 0.05
+    assert hard["mean_collisions_se"] == 0.0  # every success scraped the same
+    assert hard["mean_collision_onsets_se"] > 0.0
+    as_if_independent = benchmark.summarise(trials)["hard"]
+    assert as_if_independent["success_rate_se"] < 0.07
+    md = benchmark.markdown([{"task": "confined_hier", "checkpoint": "m.pt", "levels": {"hard": hard}}])
+    assert f"| 50.0 ± {100 * hard['success_rate_se']:.1f} % |" in md and "| 7.0 ± 0.0 |" in md
+    one = benchmark.summarise({k: v[:10] for k, v in trials.items()}, trials_per_terrain=10)["hard"]
+    assert one["success_rate_se"] is None, "one terrain has no spread to resample"
 
 
 @pytest.mark.parametrize("script,args,message", [
