@@ -49,6 +49,7 @@ from dexloco.cli import (RunConfig, UsageError, atomic_write_bytes, atomic_write
 from dexloco.metrics import APPROACHES, PAPER, convergence_steps, read_progress, terrain_se
 from dexloco.throughput import device_name
 from envs import terrain as T
+from envs.confined import max_episode_length
 from rewards import terms
 
 OWNED = {"checkpoint", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "actions", "out"}
@@ -288,8 +289,7 @@ def output_path(value: str | None) -> Path:
 
 def episode_iterations(run: RunConfig) -> int:
     """Training iterations one full-length episode spans: a run's warm-up (read_progress)."""
-    policy_dt = robot.TIMESTEP * run.env.sim.decimation
-    return math.ceil(run.env.termination.episode_length_s / policy_dt / run.train.num_steps_per_env)
+    return math.ceil(max_episode_length(run.env) / run.train.num_steps_per_env)
 
 
 def trained_steps(checkpoint: dict, progress: tuple[np.ndarray, np.ndarray] | None) -> float | None:

@@ -51,6 +51,11 @@ def terrain_for(cfg) -> T.Terrain:
     return T.generate(level_counts(tc.levels, cfg.num_envs), seed=tc.seed, wall_y=tc.wall_y, ceiling_z=tc.ceiling_z)
 
 
+def max_episode_length(cfg) -> int:
+    """Policy steps in one full-length episode of an env built from ``cfg`` (the time limit)."""
+    return int(math.ceil(cfg.termination.episode_length_s / (robot.TIMESTEP * cfg.sim.decimation)))
+
+
 BACKENDS = ("auto", "warp", "mujoco")
 
 
@@ -97,7 +102,7 @@ class ConfinedEnv(VecEnv):
         self.num_envs = cfg.num_envs
         self.num_actions = 12
         self.dt = robot.TIMESTEP * cfg.sim.decimation
-        self.max_episode_length = int(math.ceil(cfg.termination.episode_length_s / self.dt))
+        self.max_episode_length = max_episode_length(cfg)
         self.generator = torch.Generator(device=self.device).manual_seed(int(cfg.seed))
         self.terrain = terrain_for(cfg) if terrain is None else terrain
         if self.terrain.num_envs < self.num_envs:
