@@ -47,9 +47,9 @@ from dexloco import registry, robot
 from dexloco.cli import (RunConfig, UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
                          make_policy, parse_int, parse_kv, pick_device, run_main, saved_env_steps, split_overrides)
 from dexloco.metrics import APPROACHES, PAPER, convergence_steps, read_progress, terrain_se
-from dexloco.throughput import device_name
+from dexloco.throughput import device_name, versions
 from envs import terrain as T
-from envs.confined import max_episode_length
+from envs.confined import max_episode_length, resolve_backend
 from rewards import terms
 
 OWNED = {"checkpoint", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "actions", "out"}
@@ -197,7 +197,18 @@ def markdown(results: list[dict]) -> str:
     return (f"Success rate ({trials}{spread})\n\n" + "\n".join(success)
             + "\n\nMean collision count over successful trials\n\n" + "\n".join(collisions)
             + "\n\nTraining env steps (convergence: see dexloco.metrics.convergence_steps)\n\n" + "\n".join(steps) + "\n"
-            + collision_breakdown(results))
+            + collision_breakdown(results) + provenance(results))
+
+
+def provenance(results: list[dict]) -> str:
+    """Where each result was evaluated: the machine, the physics backend and the package versions
+    (results written before these were recorded show the machine only)."""
+    lines = []
+    for r in results:
+        where = r.get("device", "?") + (f", {r['backend']} backend" if r.get("backend") else "")
+        pkgs = ", ".join(f"{k} {v}" for k, v in r.get("versions", {}).items())
+        lines.append(f"- {Path(r['checkpoint']).name}: {where}" + (f" ({pkgs})" if pkgs else ""))
+    return "\nEvaluated on\n\n" + "\n".join(lines) + "\n"
 
 
 def collision_breakdown(results: list[dict]) -> str:
@@ -349,7 +360,9 @@ def main(argv: list[str]) -> int:
         progress = read_progress(Path(path).parent / "progress.csv", warmup=episode_iterations(run))
         results.append({
             "task": run.task, "checkpoint": str(path), "device": device_name(torch.device(device)),
-            "command": command, "envs_per_level": envs_per_level if not own.get("terrain") else None,
+            # MuJoCo C is deterministic only for one machine type and one release: name both
+            "backend": resolve_backend(eval_env_cfg(run.env, env_over).sim.backend, torch.device(device)),
+            "versions": versions(), "command": command, "envs_per_level": envs_per_level if not own.get("terrain") else None,
             "trials_per_terrain": trials, "seed": seed, "actions": actions, "terrain": own.get("terrain") or f"eval seed {EVAL_SEED_OFFSET + seed}",
             "levels": summarise(merged, trials),
             "convergence_steps": convergence_steps(*progress) if progress else None,

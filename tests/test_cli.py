@@ -127,7 +127,7 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     data = json.loads(out.read_text())
     assert data["actions"] == "sample"
-    assert {"task", "checkpoint", "device", "command", "levels"} <= set(data)
+    assert {"task", "checkpoint", "device", "backend", "versions", "command", "levels"} <= set(data)
     assert set(data["levels"]) == {"easy", "medium", "hard"}
     for level in data["levels"].values():
         assert 0.0 <= level["success_rate"] <= 1.0 and level["trials"] == 2
@@ -136,6 +136,8 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
     assert out.with_suffix(".md").is_file() and out.with_suffix(".png").stat().st_size > 5_000
     md = out.with_suffix(".md").read_text()
     assert "hierarchical dexterity (paper) | 96.8 % | 51.5 % | 39.4 %" in md and "collision" in md.lower()
+    assert data["backend"] in ("warp", "mujoco") and data["versions"]["mujoco"]
+    assert f"{data['backend']} backend (python " in md
 
     # tables= merges earlier results without running anything, and only results of the same trials
     other = dict(data, checkpoint="other/model_9.pt")
