@@ -47,7 +47,7 @@ from dexloco import registry, robot
 from dexloco.cli import (RunConfig, UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
                          make_policy, parse_int, parse_kv, pick_device, run_main, saved_env_steps, split_overrides)
 from dexloco.metrics import APPROACHES, PAPER, convergence_steps, read_progress, terrain_se
-from dexloco.throughput import device_name, versions
+from dexloco.provenance import device_name, versions
 from envs import terrain as T
 from envs.confined import max_episode_length, resolve_backend
 from rewards import terms

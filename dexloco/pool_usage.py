@@ -31,7 +31,7 @@ def measure(regime: str, checkpoint: str, num_envs: int, steps: int, device: str
     """Peak pool use over ``steps`` env steps of one regime (see the module docstring)."""
     from dexloco import registry
     from dexloco.cli import eval_env_cfg, load_checkpoint, make_policy
-    from dexloco.throughput import device_name
+    from dexloco.provenance import device_name
 
     if regime not in REGIMES:
         raise ValueError(f"regime must be one of {REGIMES}, got {regime!r}")

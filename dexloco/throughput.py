@@ -19,46 +19,18 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import torch
 
+from dexloco.provenance import device_name, versions
+
 
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def device_name(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return f"{line.split(':', 1)[1].strip()} ({os.cpu_count()} cores)"
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "cpu"
-
-
-def versions() -> dict[str, str]:
-    import mujoco
-    import mujoco_warp
-    import warp
-
-    from importlib import metadata
-
-    out = {"python": platform.python_version(), "torch": torch.__version__, "mujoco": mujoco.__version__,
-           "mujoco_warp": getattr(mujoco_warp, "__version__", "?"), "warp": warp.__version__}
-    try:
-        out["rsl_rl"] = metadata.version("rsl-rl-lib")
-    except metadata.PackageNotFoundError:
-        out["rsl_rl"] = "?"
-    return out
 
 
 def gpu_mem_gb(device: torch.device) -> float | None:
