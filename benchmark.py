@@ -197,10 +197,10 @@ def markdown(results: list[dict]) -> str:
     return (f"Success rate ({trials}{spread})\n\n" + "\n".join(success)
             + "\n\nMean collision count over successful trials\n\n" + "\n".join(collisions)
             + "\n\nTraining env steps (convergence: see dexloco.metrics.convergence_steps)\n\n" + "\n".join(steps) + "\n"
-            + collision_breakdown(results) + provenance(results))
+            + collision_breakdown(results) + evaluated_on(results))
 
 
-def provenance(results: list[dict]) -> str:
+def evaluated_on(results: list[dict]) -> str:
     """Where each result was evaluated: the machine, the physics backend and the package versions
     (results written before these were recorded show the machine only)."""
     lines = []
