@@ -11,7 +11,9 @@ evaluates on your own terrains instead: a ``.npz`` with ``pyramids`` (E, 24, 6) 
 ``envs.terrain.Terrain.save``); every terrain runs ``trials`` times and results are grouped by
 level name. Besides success, collisions and time to goal, each level reports the mean progress
 (furthest trunk x beyond the start, capped at the goal's x, m) of all its trials, and the
-collision count split by body group with the number of contacts that began. Success rate,
+collision count split by body group with the number of contacts that began, and how the failed
+trials ended: a fall (trunk too low or tilted, or a diverged simulation) or the time limit, with
+how far the timed-out ones had got. Success rate,
 collisions and contacts begun carry a standard error from resampling whole terrains (the
 trials of one terrain share its pyramids, so 10 of them are not 10 independent draws). Writes JSON and
 Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and a bar chart PNG beside
@@ -88,6 +90,7 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
     n, dev = base.num_envs, base.device
     finished = torch.zeros(n, dtype=torch.bool, device=dev)
     success = torch.zeros(n, dtype=torch.bool, device=dev)
+    fell = torch.zeros(n, dtype=torch.bool, device=dev)
     collisions = torch.zeros(n, device=dev)
     by_group = torch.zeros(n, len(COLLISION_GROUPS), device=dev)
     onsets = torch.zeros(n, device=dev)
@@ -111,12 +114,13 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
             was_touching = touching
             newly = dones & active
             success |= newly & base.success
+            fell |= newly & base.fell  # a diverged world counts as a fall, as in training
             duration = torch.where(newly, torch.full_like(duration, (t + 1) * base.dt), duration)
             finished |= dones
             if t % 50 == 49 and bool(finished.all()):
                 break
     base.sim.raise_on_overflow()
-    return {"success": success.cpu().numpy(), "collisions": collisions.cpu().numpy(),
+    return {"success": success.cpu().numpy(), "fell": fell.cpu().numpy(), "collisions": collisions.cpu().numpy(),
             "collisions_by_group": by_group.cpu().numpy(), "collision_onsets": onsets.cpu().numpy(),
             "time_s": duration.cpu().numpy(), "progress_m": (furthest - start_x).cpu().numpy(),
             "level": np.array(cases.level)}
@@ -129,6 +133,8 @@ def summarise(trials: dict[str, np.ndarray], trials_per_terrain: int = 1) -> dic
     for level in dict.fromkeys(trials["level"].tolist()):
         sel = trials["level"] == level
         ok = sel & trials["success"]
+        # every episode ends on the goal, a fall or the time limit: what is neither timed out
+        timed_out = sel & ~trials["success"] & ~trials["fell"]
         terrain = np.unique(terrain_of[sel], return_inverse=True)[1]
 
         def per_terrain(values: np.ndarray) -> np.ndarray:
@@ -145,10 +151,15 @@ def summarise(trials: dict[str, np.ndarray], trials_per_terrain: int = 1) -> dic
                       "mean_collision_onsets": float(trials["collision_onsets"][ok].mean()) if ok.any() else None,
                       "mean_time_s": float(trials["time_s"][ok].mean()) if ok.any() else None,
                       "mean_progress_m": float(trials["progress_m"][sel].mean()),
+                      "fall_rate": float(trials["fell"][sel].mean()),
+                      "timeout_rate": float(timed_out.sum() / sel.sum()),
+                      # how far the robots that ran out of time got: stuck at the first pyramids, or nearly there
+                      "mean_progress_timed_out_m": float(trials["progress_m"][timed_out].mean()) if timed_out.any() else None,
                       "terrains": len(tried),
                       # per-terrain sums, in terrain order: two checkpoints on the same trials can be
                       # compared terrain by terrain (terrain_se of the paired difference)
                       "per_terrain": {"trials": tried.astype(int).tolist(), "successes": won.astype(int).tolist(),
+                                      "falls": per_terrain(trials["fell"]).astype(int).tolist(),
                                       "collisions": scraped.tolist(), "collision_onsets": begun.tolist()},
                       "success_rate_se": terrain_se(won, tried),
                       "mean_collisions_se": terrain_se(scraped, won),
@@ -197,7 +208,7 @@ def markdown(results: list[dict]) -> str:
     return (f"Success rate ({trials}{spread})\n\n" + "\n".join(success)
             + "\n\nMean collision count over successful trials\n\n" + "\n".join(collisions)
             + "\n\nTraining env steps (convergence: see dexloco.metrics.convergence_steps)\n\n" + "\n".join(steps) + "\n"
-            + collision_breakdown(results) + evaluated_on(results))
+            + collision_breakdown(results) + failure_table(results) + evaluated_on(results))
 
 
 def evaluated_on(results: list[dict]) -> str:
@@ -228,6 +239,20 @@ def collision_breakdown(results: list[dict]) -> str:
     return ("\nOur collision count over successful trials by body group (body-steps in contact), and the number "
             "of contacts that began (the authors count trunk, thigh and calf contacts, no hips)\n\n"
             + head + "\n" + "\n".join(rows) + "\n")
+
+
+def failure_table(results: list[dict]) -> str:
+    """How the failed trials ended (fell or timed out) per level; empty for results that predate it."""
+    rows = [f"| {APPROACHES.get(r['task'], r['task'])} | {level} | {_fmt(1 - lv['success_rate'], 100, ' %')} "
+            f"| {_fmt(lv['fall_rate'], 100, ' %')} | {_fmt(lv['timeout_rate'], 100, ' %')} "
+            f"| {_fmt(lv['mean_progress_timed_out_m'])} |"
+            for r in results for level, lv in r["levels"].items() if "fall_rate" in lv]
+    if not rows:
+        return ""
+    return ("\nHow the failed trials ended (share of all trials; a diverged simulation counts as a fall), and how far "
+            "the trials that ran out of time had got (m beyond the start)\n\n"
+            "| approach | level | failed | fell | timed out | progress when timed out (m) |\n"
+            "| --- | --- | --- | --- | --- | --- |\n" + "\n".join(rows) + "\n")
 
 
 def bar_chart(results: list[dict], path: Path) -> None:

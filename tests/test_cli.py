@@ -133,11 +133,13 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
         assert 0.0 <= level["success_rate"] <= 1.0 and level["trials"] == 2
         assert "mean_collisions" in level and "mean_time_s" in level and level["mean_progress_m"] > -1.0
         assert "mean_collisions_by_group" in level and "mean_collision_onsets" in level
+        assert level["success_rate"] + level["fall_rate"] + level["timeout_rate"] == pytest.approx(1.0)
     assert out.with_suffix(".md").is_file() and out.with_suffix(".png").stat().st_size > 5_000
     md = out.with_suffix(".md").read_text()
     assert "hierarchical dexterity (paper) | 96.8 % | 51.5 % | 39.4 %" in md and "collision" in md.lower()
     assert data["backend"] in ("warp", "mujoco") and data["versions"]["mujoco"]
     assert f"{data['backend']} backend (python " in md
+    assert "How the failed trials ended" in md
 
     # tables= merges earlier results without running anything, and only results of the same trials
     other = dict(data, checkpoint="other/model_9.pt")
@@ -161,7 +163,7 @@ def test_benchmark_collision_breakdown_adds_up():
     import benchmark
 
     groups = np.array([[2, 1, 3, 10], [0, 0, 0, 0], [4, 3, 1, 0]], dtype=np.float32)
-    trials = {"success": np.array([True, False, True]), "collisions": groups.sum(1),
+    trials = {"success": np.array([True, False, True]), "fell": np.zeros(3, dtype=bool), "collisions": groups.sum(1),
               "collisions_by_group": groups, "collision_onsets": np.array([3.0, 9.0, 1.0]),
               "time_s": np.array([4.0, 0.0, 6.0]), "progress_m": np.array([3.5, 0.2, 3.5]),
               "level": np.array(["easy", "easy", "easy"])}
@@ -174,13 +176,30 @@ def test_benchmark_collision_breakdown_adds_up():
     assert benchmark.collision_breakdown([{"task": "confined_hier", "levels": {"easy": {"mean_collisions": 1.0}}}]) == ""
 
 
+def test_benchmark_failures_split_into_falls_and_time_outs():
+    """A failed trial fell or ran out of time; the progress figure covers only the latter."""
+    import benchmark
+
+    trials = {"success": np.array([True, False, False, False]), "fell": np.array([False, True, False, False]),
+              "collisions": np.zeros(4), "collisions_by_group": np.zeros((4, 4)), "collision_onsets": np.zeros(4),
+              "time_s": np.ones(4), "progress_m": np.array([3.3, 0.4, 1.0, 2.0]), "level": np.array(["hard"] * 4)}
+    hard = benchmark.summarise(trials, trials_per_terrain=2)["hard"]
+    assert (hard["fall_rate"], hard["timeout_rate"], hard["mean_progress_timed_out_m"]) == (0.25, 0.5, 1.5)
+    assert hard["per_terrain"]["falls"] == [1, 0]
+    md = benchmark.failure_table([{"task": "confined_hier", "levels": {"hard": hard}}])
+    assert "| hierarchical dexterity | hard | 75.0 % | 25.0 % | 50.0 % | 1.5 |" in md
+    none_timed_out = benchmark.summarise({k: v[:2] for k, v in trials.items()}, trials_per_terrain=2)["hard"]
+    assert none_timed_out["timeout_rate"] == 0.0 and none_timed_out["mean_progress_timed_out_m"] is None
+    assert benchmark.failure_table([{"task": "confined_hier", "levels": {"hard": {"success_rate": 0.5}}}]) == ""
+
+
 def test_benchmark_standard_errors_resample_whole_terrains():
     """Trials of one terrain are correlated: the spread is that of 10 terrains, not 100 trials."""
     import benchmark
 
     won = np.repeat(np.arange(10) < 5, 10)  # 10 terrains x 10 trials, each terrain all or nothing
     n = len(won)
-    trials = {"success": won, "collisions": np.full(n, 7.0), "collisions_by_group": np.zeros((n, 4)),
+    trials = {"success": won, "fell": np.zeros(n, dtype=bool), "collisions": np.full(n, 7.0), "collisions_by_group": np.zeros((n, 4)),
               "collision_onsets": np.where(np.arange(n) < 10, 1.0, 3.0), "time_s": np.ones(n),
               "progress_m": np.ones(n), "level": np.array(["hard"] * n)}
     hard = benchmark.summarise(trials, trials_per_terrain=10)["hard"]
