@@ -73,6 +73,9 @@ class PlannerCfg:
     yaw_deg: tuple[float, ...] = (0.0, 22.5, -22.5, 45.0, -45.0)
     torso_size: tuple[float, float, float] = (0.3762, 0.0935, 0.114)  # length, width, height
     footprint_samples: tuple[int, int] = (5, 3)  # points along length, width on the bottom and top faces
+    # torso boxes checked on the straight way to each candidate, besides the candidate itself
+    # (0: the candidate only, as the paper): see planners/reactive.py
+    path_checks: int = 0
     grid_resolution: float = 0.05  # local height grid the candidates read (authors: 5 cm)
     rotation_penalty: float = 0.1  # score per rad of |roll| + |pitch| + |yaw|
     # among poses that differ only in height, the one nearest this wins (the skills task commands

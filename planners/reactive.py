@@ -4,7 +4,9 @@ A fixed set of candidate torso poses (x, y, h, roll, pitch, yaw) is laid out in 
 frame — the robot's own, as in the paper, or one facing the goal (``planner.frame``) — with x, y,
 yaw relative to that frame and h, roll, pitch absolute. A candidate is
 *valid* when the torso box at that pose clears the terrain: at every sample point of its
-footprint the floor lies below the box's bottom face and the ceiling above its top face. Among
+footprint the floor lies below the box's bottom face and the ceiling above its top face — and,
+with ``planner.path_checks = P``, also at P evenly spaced points of the straight way from the
+robot to it, at the candidate's own height and attitude (the paper checks the candidate only). Among
 valid candidates the planner picks the one whose position is closest to the global goal plus a
 rotation penalty ``rotation_penalty · (|roll| + |pitch| + |yaw|)``.
 
@@ -107,21 +109,32 @@ class ReactivePlanner:
         shapes, shape_of = torch.unique(c[:, [0, 1, 3, 4, 5]], dim=0, return_inverse=True)
         rot = euler_matrix(shapes[:, 2], shapes[:, 3], shapes[:, 4])  # (U, 3, 3)
         centre = torch.stack([shapes[:, 0], shapes[:, 1], torch.zeros(len(shapes))], -1)[:, None]
-        bottom_pts = torch.einsum("uij,sj->usi", rot, bottom) + centre  # (U, S, 3), local frame, h = 0
-        top_pts = torch.einsum("uij,sj->usi", rot, top) + centre
-        pts_xy = torch.cat([bottom_pts[..., :2], top_pts[..., :2]], 1)  # (U, 2S, 2)
+        if cfg.path_checks < 0:
+            raise ValueError(f"planner.path_checks must be >= 0, got {cfg.path_checks}")
+        # the box at the candidate, then at evenly spaced points of the straight way there: a pose
+        # that fits but lies behind a pyramid the torso cannot pass is not the way forward
+        along = torch.arange(cfg.path_checks + 1, 0, -1) / (cfg.path_checks + 1)  # (P + 1,), 1 first
+        centres = along[None, :, None] * centre  # (U, P + 1, 3)
+        bottom_pts = (torch.einsum("uij,sj->usi", rot, bottom)[:, None] + centres[:, :, None]).flatten(1, 2)
+        top_pts = (torch.einsum("uij,sj->usi", rot, top)[:, None] + centres[:, :, None]).flatten(1, 2)
+        pts_xy = torch.cat([bottom_pts[..., :2], top_pts[..., :2]], 1)  # (U, 2S(P + 1), 2)
         res = cfg.grid_resolution
-        lo = pts_xy.reshape(-1, 2).min(0).values - res
-        hi = pts_xy.reshape(-1, 2).max(0).values + res
-        nxg, nyg = int(math.ceil((hi[0] - lo[0]) / res)) + 1, int(math.ceil((hi[1] - lo[1]) / res)) + 1
-        ax = lo[0] + res * torch.arange(nxg)
-        ay = lo[1] + res * torch.arange(nyg)
-        grid = torch.stack(torch.meshgrid(ax, ay, indexing="ij"), -1).reshape(-1, 2)
+        # The grid's cells are laid from the candidates' own samples and only extended, whole cells
+        # at a time, over the way there: each candidate sample reads the same cell with or without
+        # path checks, so they can only add penetration (and path_checks=0 is the grid as it was).
+        end_xy = torch.cat([bottom_pts[:, :len(face), :2], top_pts[:, :len(face), :2]], 1).reshape(-1, 2)
+        lo = end_xy.min(0).values - res
+        extra_lo = ((lo - (pts_xy.reshape(-1, 2).min(0).values - res)) / res).ceil().clamp(min=0).long()
+        extra_hi = ((pts_xy.reshape(-1, 2).max(0).values - end_xy.max(0).values) / res).ceil().clamp(min=0).long()
+        span = [int(math.ceil((end_xy[:, d].max() + res - lo[d]) / res)) + 1 for d in range(2)]
+        cells = [torch.arange(-int(extra_lo[d]), span[d] + int(extra_hi[d])) for d in range(2)]
+        nxg, nyg = len(cells[0]), len(cells[1])
+        grid = torch.stack(torch.meshgrid(lo[0] + res * cells[0], lo[1] + res * cells[1], indexing="ij"), -1).reshape(-1, 2)
         self.grid_local = grid.to(self.device)  # (G, 2)
-        ix = ((pts_xy[..., 0] - lo[0]) / res).round().long().clamp(0, nxg - 1)
-        iy = ((pts_xy[..., 1] - lo[1]) / res).round().long().clamp(0, nyg - 1)
+        ix = (((pts_xy[..., 0] - lo[0]) / res).round().long() + extra_lo[0]).clamp(0, nxg - 1)
+        iy = (((pts_xy[..., 1] - lo[1]) / res).round().long() + extra_lo[1]).clamp(0, nyg - 1)
         flat = ix * nyg + iy
-        s = bottom.shape[0]
+        s = bottom_pts.shape[1]
         # The penetration kernel's inputs, made once: per shape the footprint samples' grid cells
         # and face offsets; its candidates, listed shape by shape
         # (by_shape[shape_start[u]:shape_start[u + 1]]); per candidate its h.

@@ -207,6 +207,26 @@ def test_planner_lowers_under_low_ceiling():
     assert (pen == 0).all()
 
 
+def test_planner_path_checks_refuse_a_pose_behind_a_low_ceiling():
+    """The straight-ahead pose is clear, but a ceiling pyramid hanging to 0.08 m lies on the way to it."""
+    terrain = one_pyramid_terrain([(0, [-0.85, 0.0, 0.5, 0.3, 0.3, -0.42])], 1)
+    args = (torch.tensor([0]), torch.tensor([[-1.0, 0.0]]), torch.tensor([0.0]), torch.tensor([[1.75, 0.0]]))
+    endpoint_only = ReactivePlanner(PlannerCfg(), terrain, "cpu")
+    pose, valid = endpoint_only.plan(*args)
+    assert valid.all() and pose[0, :2].tolist() == pytest.approx([-0.5, 0.0], abs=1e-5), "the paper's planner goes straight"
+    swept = ReactivePlanner(PlannerCfg(path_checks=1), terrain, "cpu")
+    pose, valid = swept.plan(*args)
+    assert valid.all() and abs(pose[0, 1].item()) > 0.3, f"should go round the pyramid, got y = {pose[0, 1]:.2f}"
+    # checking more of the way can only add penetration, never remove it
+    rnd = generate({"hard": 4}, seed=5)
+    ids, xy, yaw = torch.arange(4), torch.tensor([[-1.0, 0.1], [-0.3, -0.2], [0.2, 0.3], [0.8, 0.0]]), torch.zeros(4)
+    before = ReactivePlanner(PlannerCfg(), rnd, "cpu").validity(ids, xy, yaw)
+    after = ReactivePlanner(PlannerCfg(path_checks=2), rnd, "cpu").validity(ids, xy, yaw)
+    assert (after >= before).all() and (after > before).any()
+    with pytest.raises(ValueError, match="planner.path_checks must be >= 0"):
+        ReactivePlanner(PlannerCfg(path_checks=-1), rnd, "cpu")
+
+
 def test_penetration_kernel_answers_as_the_torch_formula():
     """The Warp kernel against the gathers and reductions it replaced (the shipped policies were
     trained with those): bit for bit, for random poses in random terrains."""
