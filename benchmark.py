@@ -167,6 +167,17 @@ def summarise(trials: dict[str, np.ndarray], trials_per_terrain: int = 1) -> dic
     return out
 
 
+def _overrides(r: dict) -> str:
+    """The env config overrides a result was evaluated with, as typed (empty for none)."""
+    return " ".join(f"{k}={v}" for k, v in (r.get("env_overrides") or {}).items())
+
+
+def _approach(r: dict) -> str:
+    """The approach's name, with the overrides it was evaluated with, if any."""
+    name, over = APPROACHES.get(r["task"], r["task"]), _overrides(r)
+    return f"{name} ({over})" if over else name
+
+
 def _fmt(v: float | None, scale: float = 1.0, unit: str = "", se: float | None = None) -> str:
     if v is None:
         return "–"
@@ -198,7 +209,7 @@ def markdown(results: list[dict]) -> str:
             success.append(row(label, (_fmt(paper["success"].get(k), unit=" %") for k in levels)))
             collisions.append(row(label, (_fmt(coll.get(k)) for k in levels)))
             steps.append(row(label, (mega(paper["convergence_steps"]), "–")))
-        label = f"**{name} (ours, {Path(r['checkpoint']).name})**"
+        label = f"**{name} (ours, {Path(r['checkpoint']).name}{', ' + _overrides(r) if _overrides(r) else ''})**"
         success.append(row(label, ours(r["levels"], "success_rate", 100, " %")))
         collisions.append(row(label, ours(r["levels"], "mean_collisions")))
         steps.append(row(label, (mega(r.get("convergence_steps")), mega(r.get("trained_env_steps")))))
@@ -226,7 +237,7 @@ def collision_breakdown(results: list[dict]) -> str:
     """Our collision count by body group, and the contacts begun; empty for results that predate them."""
     rows = []
     for r in results:
-        name = APPROACHES.get(r["task"], r["task"])
+        name = _approach(r)
         for level, lv in r["levels"].items():
             groups, onsets = lv.get("mean_collisions_by_group"), lv.get("mean_collision_onsets")
             if groups is not None:
@@ -243,7 +254,7 @@ def collision_breakdown(results: list[dict]) -> str:
 
 def failure_table(results: list[dict]) -> str:
     """How the failed trials ended (fell or timed out) per level; empty for results that predate it."""
-    rows = [f"| {APPROACHES.get(r['task'], r['task'])} | {level} | {_fmt(1 - lv['success_rate'], 100, ' %')} "
+    rows = [f"| {_approach(r)} | {level} | {_fmt(1 - lv['success_rate'], 100, ' %')} "
             f"| {_fmt(lv['fall_rate'], 100, ' %')} | {_fmt(lv['timeout_rate'], 100, ' %')} "
             f"| {_fmt(lv['mean_progress_timed_out_m'])} |"
             for r in results for level, lv in r["levels"].items() if "fall_rate" in lv]
@@ -265,7 +276,7 @@ def bar_chart(results: list[dict], path: Path) -> None:
     series = []
     for r in results:
         name = APPROACHES.get(r["task"], r["task"])
-        series.append((f"{name} (ours)", [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]))
+        series.append((f"{_approach(r)} (ours)", [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]))
         if r["task"] in PAPER:
             series.append((f"{name} (paper)", [PAPER[r["task"]]["success"].get(k, 0) for k in levels]))
     fig, ax = plt.subplots(figsize=(2 + 2 * len(levels), 4))
@@ -352,7 +363,9 @@ def main(argv: list[str]) -> int:
         return 0
     checkpoints = [w.partition("=")[2] for w in argv if w.startswith("checkpoint=")]
     args = parse_kv([w for w in argv if not w.startswith("checkpoint=")])
-    own, env_over, _ = split_overrides(args, OWNED)
+    own, env_over, train_over = split_overrides(args, OWNED)
+    if train_over:
+        raise UsageError(f"benchmark.py evaluates and does not train: train.{next(iter(train_over))} has no effect here")
     if not checkpoints:
         raise UsageError("checkpoint=PATH is required (repeat it to compare several)")
     envs_per_level = parse_int("envs_per_level", own.get("envs_per_level", "100"), 1)
@@ -387,7 +400,7 @@ def main(argv: list[str]) -> int:
             "task": run.task, "checkpoint": str(path), "device": device_name(torch.device(device)),
             # MuJoCo C is deterministic only for one machine type and one release: name both
             "backend": resolve_backend(eval_env_cfg(run.env, env_over).sim.backend, torch.device(device)),
-            "versions": versions(), "command": command, "envs_per_level": envs_per_level if not own.get("terrain") else None,
+            "versions": versions(), "command": command, "env_overrides": env_over, "envs_per_level": envs_per_level if not own.get("terrain") else None,
             "trials_per_terrain": trials, "seed": seed, "actions": actions, "terrain": own.get("terrain") or f"eval seed {EVAL_SEED_OFFSET + seed}",
             "levels": summarise(merged, trials),
             "convergence_steps": convergence_steps(*progress) if progress else None,

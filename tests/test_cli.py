@@ -140,6 +140,8 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
     assert data["backend"] in ("warp", "mujoco") and data["versions"]["mujoco"]
     assert f"{data['backend']} backend (python " in md
     assert "How the failed trials ended" in md
+    assert data["env_overrides"] == {"termination.episode_length_s": "0.5"}
+    assert "(ours, model_1.pt, termination.episode_length_s=0.5)" in md
 
     # tables= merges earlier results without running anything, and only results of the same trials
     other = dict(data, checkpoint="other/model_9.pt")
@@ -227,6 +229,7 @@ def test_benchmark_standard_errors_resample_whole_terrains():
     ("benchmark.py", [], "checkpoint=PATH is required"),
     ("benchmark.py", ["tables="], "tables= needs at least one benchmark JSON"),
     ("benchmark.py", ["checkpoint=model_1.pt", "actions=greedy"], "actions must be one of mean, sample"),
+    ("benchmark.py", ["checkpoint=model_1.pt", "train.algorithm.gamma=0.9"], "train.algorithm.gamma has no effect here"),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, script, args, message):
     before = tree(tmp_path)
