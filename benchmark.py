@@ -209,7 +209,7 @@ def markdown(results: list[dict]) -> str:
             success.append(row(label, (_fmt(paper["success"].get(k), unit=" %") for k in levels)))
             collisions.append(row(label, (_fmt(coll.get(k)) for k in levels)))
             steps.append(row(label, (mega(paper["convergence_steps"]), "–")))
-        label = f"**{name} (ours, {Path(r['checkpoint']).name}{', ' + _overrides(r) if _overrides(r) else ''})**"
+        label = f"**{name} (ours, {', '.join(filter(None, (Path(r['checkpoint']).name, _overrides(r))))})**"
         success.append(row(label, ours(r["levels"], "success_rate", 100, " %")))
         collisions.append(row(label, ours(r["levels"], "mean_collisions")))
         steps.append(row(label, (mega(r.get("convergence_steps")), mega(r.get("trained_env_steps")))))

@@ -97,6 +97,8 @@ class ReactivePlanner:
         nx, ny = cfg.footprint_samples
         if nx < 2 or ny < 2:
             raise ValueError("footprint_samples must be at least (2, 2): the corners are always checked")
+        if cfg.path_checks < 0:
+            raise ValueError(f"planner.path_checks must be >= 0, got {cfg.path_checks}")
         sx = torch.linspace(-length / 2, length / 2, nx)
         sy = torch.linspace(-width / 2, width / 2, ny)
         gx, gy = torch.meshgrid(sx, sy, indexing="ij")
@@ -109,8 +111,6 @@ class ReactivePlanner:
         shapes, shape_of = torch.unique(c[:, [0, 1, 3, 4, 5]], dim=0, return_inverse=True)
         rot = euler_matrix(shapes[:, 2], shapes[:, 3], shapes[:, 4])  # (U, 3, 3)
         centre = torch.stack([shapes[:, 0], shapes[:, 1], torch.zeros(len(shapes))], -1)[:, None]
-        if cfg.path_checks < 0:
-            raise ValueError(f"planner.path_checks must be >= 0, got {cfg.path_checks}")
         # the box at the candidate, then at evenly spaced points of the straight way there: a pose
         # that fits but lies behind a pyramid the torso cannot pass is not the way forward
         along = torch.arange(cfg.path_checks + 1, 0, -1) / (cfg.path_checks + 1)  # (P + 1,), 1 first
