@@ -124,10 +124,11 @@ class ReactivePlanner:
         # path checks, so they can only add penetration (and path_checks=0 is the grid as it was).
         end_xy = torch.cat([bottom_pts[:, :len(face), :2], top_pts[:, :len(face), :2]], 1).reshape(-1, 2)
         all_xy = pts_xy.reshape(-1, 2)
-        lo = end_xy.min(0).values - res
-        extra_lo = ((end_xy.min(0).values - all_xy.min(0).values) / res).ceil().long()
-        extra_hi = ((all_xy.max(0).values - end_xy.max(0).values) / res).ceil().long()
-        span = [int(math.ceil((end_xy[:, d].max() + res - lo[d]) / res)) + 1 for d in range(2)]
+        end_lo, end_hi = end_xy.min(0).values, end_xy.max(0).values
+        lo = end_lo - res
+        extra_lo = ((end_lo - all_xy.min(0).values) / res).ceil().long()
+        extra_hi = ((all_xy.max(0).values - end_hi) / res).ceil().long()
+        span = [int(math.ceil((end_hi[d] + res - lo[d]) / res)) + 1 for d in range(2)]
         cells = [torch.arange(-int(extra_lo[d]), span[d] + int(extra_hi[d])) for d in range(2)]
         nxg, nyg = len(cells[0]), len(cells[1])
         grid = torch.stack(torch.meshgrid(lo[0] + res * cells[0], lo[1] + res * cells[1], indexing="ij"), -1).reshape(-1, 2)
