@@ -200,9 +200,11 @@ def markdown(results: list[dict]) -> str:
     def ours(by_level: dict, key: str, scale: float = 1.0, unit: str = ""):
         return (_fmt(by_level.get(k, {}).get(key), scale, unit, by_level.get(k, {}).get(f"{key}_se")) for k in levels)
 
+    shown: set[str] = set()  # the paper's row once per task, before the first of ours
     for r in results:
         name = APPROACHES.get(r["task"], r["task"])
-        paper = PAPER.get(r["task"])
+        paper = PAPER.get(r["task"]) if r["task"] not in shown else None
+        shown.add(r["task"])
         if paper:
             coll = paper["collisions"] or {}
             label = f"{name} (paper)"
@@ -273,11 +275,12 @@ def bar_chart(results: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     levels = list(dict.fromkeys(k for r in results for k in r["levels"]))
-    series = []
+    series, shown = [], set()
     for r in results:
         name = APPROACHES.get(r["task"], r["task"])
         series.append((f"{_approach(r)} (ours)", [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]))
-        if r["task"] in PAPER:
+        if r["task"] in PAPER and r["task"] not in shown:
+            shown.add(r["task"])
             series.append((f"{name} (paper)", [PAPER[r["task"]]["success"].get(k, 0) for k in levels]))
     fig, ax = plt.subplots(figsize=(2 + 2 * len(levels), 4))
     width = 0.8 / len(series)

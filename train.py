@@ -231,9 +231,10 @@ def main(argv: list[str]) -> int:
     try:
         runner.learn(train_cfg.max_iterations)
     except TimeBudgetReached:
+        last = f"model_{runner.current_learning_iteration}.pt"  # rsl-rl numbers checkpoints from 0
         if run_dir is not None:
-            runner.save(str(run_dir / f"model_{runner.current_learning_iteration}.pt"))
-        say(f"[train] max_minutes reached after iteration {runner.current_learning_iteration + 1}; saved")
+            runner.save(str(run_dir / last))
+        say(f"[train] max_minutes reached after iteration {runner.current_learning_iteration + 1}; saved {last}")
     finally:
         leave_group()
     env.unwrapped.sim.raise_on_overflow()

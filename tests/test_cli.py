@@ -151,7 +151,9 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     rows = json.loads(merged.read_text())["results"]
     assert [r["checkpoint"] for r in rows] == [data["checkpoint"], "other/model_9.pt"]
-    assert merged.with_suffix(".md").read_text().count("(ours, model_") == 3 * 2
+    merged_md = merged.with_suffix(".md").read_text()
+    assert merged_md.count("(ours, model_") == 3 * 2
+    assert merged_md.count("hierarchical dexterity (paper) |") == 3  # once per table, not once per checkpoint
     (tmp_path / "other.json").write_text(json.dumps(dict(other, seed=5)))
     res = run("benchmark.py", f"tables={out},{tmp_path / 'other.json'}", f"out={tmp_path / 'mixed.json'}")
     assert res.returncode != 0 and "other seed" in res.stderr and not (tmp_path / "mixed.json").exists()
