@@ -26,6 +26,14 @@ progress.csv beside each checkpoint.
 merges earlier results (the same trials: same terrains, trials and seed) into one set of tables
 without running anything.
 
+    python benchmark.py compare=BASE.json,NEW.json[,...] [out=PATH.md]
+
+prints, without running anything, each later result against the first (the first row of a
+merged file is the base for the rest), level by level: success, collisions over successes and
+contacts begun, each with its difference from the base and that difference's standard error,
+resampling whole terrains paired across the two (dexloco.metrics.paired_difference) — the
+figure to read before calling one checkpoint better than another. ``out`` also writes the table.
+
 ``actions=sample`` draws each action from the policy's Gaussian instead of taking its mean (the
 protocol's ``mean``): a diagnostic for a policy that succeeds in training, where actions are
 sampled, but not in evaluation.
@@ -48,7 +56,7 @@ from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry, robot
 from dexloco.cli import (RunConfig, UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
                          make_policy, parse_int, parse_kv, pick_device, run_main, saved_env_steps, split_overrides)
-from dexloco.metrics import APPROACHES, PAPER, convergence_steps, read_progress, terrain_se
+from dexloco.metrics import APPROACHES, PAPER, convergence_steps, paired_difference, read_progress, terrain_se
 from dexloco.provenance import device_name, versions
 from envs import terrain as T
 from envs.confined import max_episode_length, resolve_backend
@@ -174,8 +182,12 @@ def _overrides(r: dict) -> str:
 
 def _approach(r: dict) -> str:
     """The approach's name, with the overrides it was evaluated with, if any."""
-    name, over = APPROACHES.get(r["task"], r["task"]), _overrides(r)
-    return f"{name} ({over})" if over else name
+    return APPROACHES.get(r["task"], r["task"]) + _overrides_note(r)
+
+
+def _overrides_note(r: dict) -> str:
+    over = _overrides(r)
+    return f" ({over})" if over else ""
 
 
 def _fmt(v: float | None, scale: float = 1.0, unit: str = "", se: float | None = None) -> str:
@@ -298,26 +310,70 @@ def bar_chart(results: list[dict], path: Path) -> None:
 PROTOCOL = ("envs_per_level", "trials_per_terrain", "seed", "terrain")
 
 
-def load_results(paths: list[str]) -> list[dict]:
+def load_results(paths: list[str], mode: str = "tables") -> list[dict]:
     """The per-checkpoint results of earlier benchmark JSONs; they must share one protocol."""
     if not paths:
-        raise UsageError("tables= needs at least one benchmark JSON (tables=A.json,B.json,...)")
+        raise UsageError(f"{mode}= needs at least one benchmark JSON ({mode}=A.json,B.json,...)")
     results = []
     for path in paths:
         try:
             data = json.loads(Path(path).read_text())
         except (OSError, ValueError) as exc:
-            raise UsageError(f"tables: cannot read {path}: {exc}") from None
+            raise UsageError(f"{mode}: cannot read {path}: {exc}") from None
         rows = data.get("results", [data]) if isinstance(data, dict) else []
         if not rows or not all(isinstance(r, dict) and {"task", "checkpoint", "levels", *PROTOCOL} <= set(r) for r in rows):
-            raise UsageError(f"tables: {path} is not a benchmark.py result")
+            raise UsageError(f"{mode}: {path} is not a benchmark.py result")
         results += rows
     for r in results[1:]:
         differs = [k for k in PROTOCOL if r[k] != results[0][k]]
         if differs:
-            raise UsageError(f"tables: {r['checkpoint']} was evaluated with other {', '.join(differs)} than "
+            raise UsageError(f"{mode}: {r['checkpoint']} was evaluated with other {', '.join(differs)} than "
                              f"{results[0]['checkpoint']}; the tables compare only the same trials")
     return results
+
+
+# (label, per-terrain totals, per-terrain counts, scale, unit) of each compared figure
+COMPARED = (("success", "successes", "trials", 100.0, " %"),
+            ("collisions over successes", "collisions", "successes", 1.0, ""),
+            ("contacts begun", "collision_onsets", "successes", 1.0, ""))
+
+
+def comparison(results: list[dict]) -> str:
+    """Markdown: every result after the first against the first, per level, paired terrain by terrain."""
+    if len(results) < 2:
+        raise UsageError("compare= needs a base and at least one result to set against it (compare=BASE.json,NEW.json)")
+    for r in results:
+        for level, by in r["levels"].items():
+            if "per_terrain" not in by:
+                raise UsageError(f"compare: {r['checkpoint']} holds no per-terrain sums for {level}; "
+                                 "benchmark it again with this benchmark.py")
+    base = results[0]
+    lines = [f"Against {Path(base['checkpoint']).name}{_overrides_note(base)}, on the same trials ({base['terrain']}, "
+             f"{base['trials_per_terrain']} trials per terrain); ± one standard error of the difference, resampling "
+             "whole terrains paired across the two", "",
+             "| checkpoint | level | " + " | ".join(label for label, *_ in COMPARED) + " |",
+             "| --- | --- |" + " --- |" * len(COMPARED)]
+    for r in results:
+        for level in (lv for lv in T.LEVELS if lv in base["levels"] and lv in r["levels"]):
+            b, n = base["levels"][level]["per_terrain"], r["levels"][level]["per_terrain"]
+            if b["trials"] != n["trials"]:
+                raise UsageError(f"compare: {r['checkpoint']} ran other trials than {base['checkpoint']} on {level}")
+            cells = []
+            for _, totals, counts, scale, unit in COMPARED:
+                if totals not in n or totals not in b:
+                    cells.append("–")
+                    continue
+                pair = [(np.asarray(x[totals], float), np.asarray(x[counts], float)) for x in (b, n)]
+                value = pair[1][0].sum() / pair[1][1].sum() if pair[1][1].sum() else None
+                cell = _fmt(value, scale, unit)
+                if r is not base:
+                    diff, se = paired_difference(*pair)
+                    shift = "–" if diff is None else f"{scale * diff:+.1f}"
+                    cell += f" ({shift}" + ("" if se is None else f" ± {scale * se:.1f}") + ")"
+                cells.append(cell)
+            name = Path(r["checkpoint"]).name + _overrides_note(r)
+            lines.append(f"| {name} | {level} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def write_outputs(results: list[dict], out: Path, command: str) -> None:
@@ -352,6 +408,21 @@ def trained_steps(checkpoint: dict, progress: tuple[np.ndarray, np.ndarray] | No
 
 def main(argv: list[str]) -> int:
     command = "python benchmark.py " + " ".join(shlex.quote(a) for a in argv)
+    if any(w.startswith("compare=") for w in argv):
+        args = parse_kv(argv)
+        extra = sorted(set(args) - {"compare", "out"})
+        if extra:
+            raise UsageError(f"compare= sets earlier results side by side and takes only out=, not {', '.join(extra)}")
+        out = Path(args["out"]) if "out" in args else None
+        if out is not None and out.suffix != ".md":
+            raise UsageError(f"compare writes Markdown: out must name a .md file, got {out}")
+        table = comparison(load_results([p for p in args["compare"].split(",") if p], mode="compare"))
+        print(table, end="")
+        if out is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(out, table.encode())
+            print(f"wrote {out}")
+        return 0
     if any(w.startswith("tables=") for w in argv):
         args = parse_kv(argv)
         extra = sorted(set(args) - {"tables", "out"})

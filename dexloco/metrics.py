@@ -3,7 +3,8 @@
 Success: the trunk comes within ``termination.goal_distance`` (d_g) of the global goal before
 the time limit. Collision count of a trial: the sum over its policy steps of the number of
 non-foot bodies (trunk, hips, thighs, calves) touching the terrain; reported as the mean over
-successful trials. Convergence: see :func:`convergence_steps`; spread: :func:`terrain_se`.
+successful trials. Convergence: see :func:`convergence_steps`; spread: :func:`terrain_se`, and
+of two checkpoints' difference on the same trials: :func:`paired_difference`.
 """
 
 from __future__ import annotations
@@ -92,6 +93,35 @@ def terrain_se(totals: np.ndarray, counts: np.ndarray, draws: int = 2000) -> flo
     """
     if np.count_nonzero(counts) < 2:
         return None
-    pick = np.random.default_rng(0).integers(0, len(counts), (draws, len(counts)))
+    pick = _terrain_draws(len(counts), draws)
     num, den = totals[pick].sum(1), counts[pick].sum(1)
     return float(np.std(num[den > 0] / den[den > 0], ddof=1))
+
+
+def paired_difference(base: tuple[np.ndarray, np.ndarray], new: tuple[np.ndarray, np.ndarray],
+                      draws: int = 2000) -> tuple[float | None, float | None]:
+    """``new``'s sum(totals) / sum(counts) less ``base``'s, per-terrain sums of the same terrains, and its
+    standard error from resampling whole terrains, the same draws for both.
+
+    Two checkpoints on the same trials meet the same pyramids, so what a terrain makes hard cancels
+    in the difference: its spread is far below that of either ratio alone (terrain_se). The
+    difference is None where either has no count at all, its error None below two terrains.
+    """
+    (base_totals, base_counts), (new_totals, new_counts) = base, new
+    if len(base_counts) != len(new_counts):
+        raise ValueError(f"per-terrain sums over {len(base_counts)} and {len(new_counts)} terrains do not pair")
+    if base_counts.sum() == 0 or new_counts.sum() == 0:
+        return None, None
+    diff = float(new_totals.sum() / new_counts.sum() - base_totals.sum() / base_counts.sum())
+    if min(np.count_nonzero(base_counts), np.count_nonzero(new_counts)) < 2:
+        return diff, None
+    pick = _terrain_draws(len(base_counts), draws)
+    base_den, new_den = base_counts[pick].sum(1), new_counts[pick].sum(1)
+    both = (base_den > 0) & (new_den > 0)
+    drawn = new_totals[pick].sum(1)[both] / new_den[both] - base_totals[pick].sum(1)[both] / base_den[both]
+    return diff, float(np.std(drawn, ddof=1))
+
+
+def _terrain_draws(num_terrains: int, draws: int) -> np.ndarray:
+    """Indices of ``draws`` resamplings of the terrains, with replacement; fixed, so reruns agree."""
+    return np.random.default_rng(0).integers(0, num_terrains, (draws, num_terrains))

@@ -221,6 +221,45 @@ def test_benchmark_standard_errors_resample_whole_terrains():
     assert one["success_rate_se"] is None, "one terrain has no spread to resample"
 
 
+def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
+    """A checkpoint one success better on every terrain is better by exactly that: pairing terrains
+    removes their spread, which the unpaired standard error keeps."""
+    import benchmark
+    from dexloco.cli import UsageError
+    from dexloco.metrics import paired_difference, terrain_se
+
+    def result(name: str, wins_per_terrain: list[int], scrape: float) -> dict:
+        won = np.concatenate([np.arange(10) < w for w in wins_per_terrain])
+        n = len(won)
+        trials = {"success": won, "fell": np.zeros(n, dtype=bool), "collisions": np.full(n, scrape),
+                  "collisions_by_group": np.zeros((n, 4)), "collision_onsets": np.ones(n), "time_s": np.ones(n),
+                  "progress_m": np.ones(n), "level": np.array(["hard"] * n)}
+        return {"task": "confined_hier", "checkpoint": f"run/{name}", "env_overrides": {}, "envs_per_level": 10,
+                "trials_per_terrain": 10, "seed": 0, "terrain": "eval seed 1000000",
+                "levels": benchmark.summarise(trials, trials_per_terrain=10)}
+
+    base, new = result("a.pt", list(range(10)), 2.0), result("b.pt", list(range(1, 11)), 3.0)
+    md = benchmark.comparison([base, new])
+    assert "| a.pt | hard | 45.0 % | 2.0 | 1.0 |" in md
+    assert "| b.pt | hard | 55.0 % (+10.0 ± 0.0) | 3.0 (+1.0 ± 0.0) | 1.0 (+0.0 ± 0.0) |" in md
+    per = [np.asarray(new["levels"]["hard"]["per_terrain"][k], float) for k in ("successes", "trials")]
+    assert terrain_se(*per) > 0.05, "unpaired, the terrains' spread stays in"
+    assert paired_difference((per[0], per[1]), (per[0], per[1])) == (0.0, 0.0)
+    with pytest.raises(ValueError, match="do not pair"):
+        paired_difference((per[0], per[1]), (per[0][:5], per[1][:5]))
+    (tmp_path / "a.json").write_text(json.dumps(base))
+    (tmp_path / "b.json").write_text(json.dumps(new))
+    assert benchmark.main([f"compare={tmp_path / 'a.json'},{tmp_path / 'b.json'}", f"out={tmp_path / 'ab.md'}"]) == 0
+    assert (tmp_path / "ab.md").read_text() == md
+    with pytest.raises(UsageError, match="compare: cannot read /nonexistent/a.json"):
+        benchmark.main([f"compare=/nonexistent/a.json,{tmp_path / 'b.json'}"])
+    with pytest.raises(UsageError, match="needs a base and at least one result"):
+        benchmark.comparison([base])
+    old = dict(new, levels={"hard": {k: v for k, v in new["levels"]["hard"].items() if k != "per_terrain"}})
+    with pytest.raises(UsageError, match="holds no per-terrain sums for hard"):
+        benchmark.comparison([base, old])
+
+
 @pytest.mark.parametrize("script,args,message", [
     ("train.py", ["task=confined_nope"], "unknown task 'confined_nope'"),
     ("train.py", ["task=confined_hier", "sim.nconmx=3"], "unknown config key 'sim.nconmx'"),
@@ -230,6 +269,8 @@ def test_benchmark_standard_errors_resample_whole_terrains():
     ("play.py", ["checkpoint=/nonexistent/model.pt"], "checkpoint not found"),
     ("benchmark.py", [], "checkpoint=PATH is required"),
     ("benchmark.py", ["tables="], "tables= needs at least one benchmark JSON"),
+    ("benchmark.py", ["compare=a.json,b.json"], "compare writes Markdown: out must name a .md file"),
+    ("benchmark.py", ["compare=a.json", "seed=1"], "compare= sets earlier results side by side and takes only out="),
     ("benchmark.py", ["checkpoint=model_1.pt", "actions=greedy"], "actions must be one of mean, sample"),
     ("benchmark.py", ["checkpoint=model_1.pt", "train.algorithm.gamma=0.9"], "train.algorithm.gamma has no effect here"),
 ])
