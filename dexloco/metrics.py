@@ -46,9 +46,7 @@ def convergence_steps(env_steps: np.ndarray, success: np.ndarray, window: int = 
     env_steps, success = env_steps[measured], success[measured]
     if len(success) == 0:
         return None
-    kernel = np.ones(min(window, len(success)))
-    smooth = np.convolve(success, kernel, mode="full")[: len(success)] / np.minimum(
-        np.arange(1, len(success) + 1), len(kernel))
+    smooth = trailing_mean(success, window)
     level = smooth[-final:].mean()
     if level <= 0:
         return None
@@ -58,6 +56,13 @@ def convergence_steps(env_steps: np.ndarray, success: np.ndarray, window: int = 
     if below[-1] == len(success) - 1:
         return None
     return float(env_steps[below[-1] + 1])
+
+
+def trailing_mean(values: np.ndarray, window: int) -> np.ndarray:
+    """Each entry's mean with up to ``window - 1`` entries before it (fewer at the start)."""
+    kernel = np.ones(min(window, len(values)))
+    return np.convolve(values, kernel, mode="full")[: len(values)] / np.minimum(
+        np.arange(1, len(values) + 1), len(kernel))
 
 
 def read_progress(path: Path, warmup: int = 0) -> tuple[np.ndarray, np.ndarray] | None:

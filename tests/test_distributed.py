@@ -1,5 +1,5 @@
-"""torchrun support without NCCL: contexts, per-rank seeds and terrains, and a two-rank CPU run over gloo
-(rank-0-only writing, the world size in the config, env steps over all ranks)."""
+"""torchrun support without NCCL: contexts, per-rank seeds and terrains, a two-rank CPU run over gloo
+(rank-0-only writing, the world size in the config, env steps over all ranks) and the scaling table."""
 
 from __future__ import annotations
 
@@ -16,6 +16,8 @@ from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry
 from dexloco.cli import RunConfig
 from dexloco.distributed import DistContext, context_from_env, rank_device, rank_seeds
+from dexloco.scaling import main as scaling_main
+from dexloco.scaling import read_rows, steady_rate, time_to_success
 from envs.confined import terrain_for
 from tests.conftest import ROOT
 
@@ -74,3 +76,47 @@ def test_torchrun_on_cpu_trains_with_rank_zero_writing(tmp_path):
     rows = (runs[0] / "progress.csv").read_text().strip().splitlines()[1:]
     assert [int(r.split(",")[1]) for r in rows] == [64, 128], "env steps count every rank's envs"
     assert torch.load(runs[0] / "model_1.pt", weights_only=False)["infos"]["env_steps"] == 128
+
+
+def test_progress_rows_give_the_steady_rate_and_the_time_to_a_success_rate(tmp_path):
+    csv = tmp_path / "progress.csv"
+    csv.write_text("iteration,env_steps,wall_s,success_rate\n0,100,9.0,0.0\n1,200,10.0,0.5\n2,300,10.5,0.7\n"
+                   "3,400,11.0,0.9\n")
+    rows = read_rows(csv)
+    assert steady_rate(rows, 1) == (150.0, 3)  # 300 steps in the 2 s after the compile-heavy first row
+    assert steady_rate(rows, 0) == (400 / 11.0, 4)
+    with pytest.raises(ValueError, match="need more than --warmup=4"):
+        steady_rate(rows, 4)
+    assert time_to_success(rows, 0.6, window=2) == (300.0, 10.5)  # the mean of 0.5 and 0.7
+    assert time_to_success(rows, 0.6, window=1) == (300.0, 10.5)
+    assert time_to_success(rows, 0.9, window=2) == (None, None), "0.8 at the end: never reached"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--iterations", "3", "--warmup", "3"], "must exceed --warmup"),
+    (["--out", "scaling.csv"], "must be a .json path"),
+    (["--nproc", "0"], "must be positive"),
+    (["--target-success", "1.5"], "must lie in (0, 1]"),
+    (["num_envs=8"], "num_envs= is set by dexloco.scaling itself: use --num-envs"),
+])
+def test_scaling_refuses_bad_arguments(args, message, tmp_path):
+    res = subprocess.run([sys.executable, "-m", "dexloco.scaling", "--device", "cpu", *args], capture_output=True,
+                         text=True, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert res.returncode == 2 and message in res.stderr.strip().splitlines()[-1], res.stderr
+    assert not any(tmp_path.iterdir()), "nothing written"
+
+
+def test_scaling_table_runs_one_and_two_cpu_ranks(tmp_path):
+    out = tmp_path / "scaling.json"
+    assert scaling_main(["--device", "cpu", "--nproc", "1", "2", "--num-envs", "4", "--iterations", "3",
+                         "--warmup", "1", "--target-success", "1.0", "--out", str(out),
+                         "train.num_steps_per_env=8"]) == 0
+    rows = json.loads(out.read_text())
+    assert [(r["world_size"], r["num_envs_total"]) for r in rows] == [(1, 4), (2, 8)]
+    assert all(r["train_steps_per_s"] > 0 and r["iterations_timed"] == 2 and r["backend"] == "mujoco" for r in rows)
+    assert rows[0]["efficiency"] == 1.0 and rows[0]["command"].startswith("python -m dexloco.scaling --device cpu")
+    assert all(r["wall_s_to_target"] is None for r in rows), "no policy succeeds everywhere in 3 iterations"
+    assert rows[1]["train_steps_per_s_per_rank"] == pytest.approx(rows[1]["train_steps_per_s"] / 2, abs=0.1)
+    assert rows[1]["threads_per_rank"] == max(1, (os.cpu_count() or 1) // 2)
+    assert "| 2 | 4 | 8 |" in out.with_suffix(".md").read_text()
+    assert "not reached in 3 it" in out.with_suffix(".md").read_text()
