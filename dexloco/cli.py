@@ -15,6 +15,7 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -107,6 +108,12 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2) + "\n").encode())
+
+
+def write_rows(out: Path, rows: list[dict], markdown: Callable[[list[dict]], str]) -> None:
+    """``rows`` as JSON at ``out`` and as ``markdown``'s table beside it (``.md``), each atomically."""
+    atomic_write_json(out, rows)
+    atomic_write_bytes(out.with_suffix(".md"), markdown(rows).encode())
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:

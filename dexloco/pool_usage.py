@@ -82,7 +82,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import atomic_write_bytes, atomic_write_json, shipped_checkpoint
+    from dexloco.cli import shipped_checkpoint, write_rows
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.pool_usage", description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", default=str(shipped_checkpoint("confined_hier") or ""),
@@ -105,9 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     defaults = SimCfg()
     print(markdown(rows) + f"\nconfigured defaults: sim.nconmax={defaults.nconmax} sim.njmax={defaults.njmax}")
     if args.out:
-        out = Path(args.out)
-        atomic_write_json(out, rows)
-        atomic_write_bytes(out.with_suffix(".md"), markdown(rows).encode())
+        write_rows(Path(args.out), rows, markdown)
     return 0
 
 

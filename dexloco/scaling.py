@@ -144,7 +144,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import atomic_write_bytes, atomic_write_json
+    from dexloco.cli import write_rows
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.scaling", description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="confined_hier")
@@ -201,8 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                 return 1
             rows = with_efficiency(rows)
             if out:
-                atomic_write_json(out, rows)
-                atomic_write_bytes(out.with_suffix(".md"), markdown(rows).encode())
+                write_rows(out, rows, markdown)
     print(markdown(rows))
     if out:
         print(f"wrote {out} and {out.with_suffix('.md')}")

@@ -182,7 +182,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import atomic_write_bytes, atomic_write_json
+    from dexloco.cli import atomic_write_json, write_rows
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.throughput", description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="confined_hier")
@@ -225,8 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         print(markdown(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
         gc.collect()
         if out:  # after every size, so that a run cut short keeps what it measured
-            atomic_write_json(out, earlier + rows)
-            atomic_write_bytes(out.with_suffix(".md"), markdown(earlier + rows).encode())
+            write_rows(out, earlier + rows, markdown)
     print(markdown(rows))
     if out:
         print(f"wrote {out} and {out.with_suffix('.md')}")
