@@ -406,31 +406,32 @@ def trained_steps(checkpoint: dict, progress: tuple[np.ndarray, np.ndarray] | No
     return float(progress[0][-1]) if progress else None
 
 
+def _earlier_results_args(argv: list[str], mode: str, purpose: str) -> tuple[list[str], str | None]:
+    """The JSON paths of ``mode=A.json,B.json`` and ``out``, the one other argument these modes take."""
+    args = parse_kv(argv)
+    extra = sorted(set(args) - {mode, "out"})
+    if extra:
+        raise UsageError(f"{mode}= {purpose} and takes only out=, not {', '.join(extra)}")
+    return [p for p in args[mode].split(",") if p], args.get("out")
+
+
 def main(argv: list[str]) -> int:
     command = "python benchmark.py " + " ".join(shlex.quote(a) for a in argv)
     if any(w.startswith("compare=") for w in argv):
-        args = parse_kv(argv)
-        extra = sorted(set(args) - {"compare", "out"})
-        if extra:
-            raise UsageError(f"compare= sets earlier results side by side and takes only out=, not {', '.join(extra)}")
-        out = Path(args["out"]) if "out" in args else None
+        inputs, out_arg = _earlier_results_args(argv, "compare", "sets earlier results side by side")
+        out = Path(out_arg) if out_arg is not None else None
         if out is not None and out.suffix != ".md":
             raise UsageError(f"compare writes Markdown: out must name a .md file, got {out}")
-        table = comparison(load_results([p for p in args["compare"].split(",") if p], mode="compare"))
+        table = comparison(load_results(inputs, mode="compare"))
         print(table, end="")
         if out is not None:
-            out.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_bytes(out, table.encode())
             print(f"wrote {out}")
         return 0
     if any(w.startswith("tables=") for w in argv):
-        args = parse_kv(argv)
-        extra = sorted(set(args) - {"tables", "out"})
-        if extra:
-            raise UsageError(f"tables= merges earlier results and takes only out=, not {', '.join(extra)}")
-        inputs = [p for p in args["tables"].split(",") if p]
+        inputs, out_arg = _earlier_results_args(argv, "tables", "merges earlier results")
         results = load_results(inputs)
-        out = output_path(args.get("out"))
+        out = output_path(out_arg)
         if any(out.resolve() == Path(p).resolve() for p in inputs):
             raise UsageError(f"out={out} is one of the tables= inputs; name a new file")
         write_outputs(results, out, command)

@@ -107,9 +107,9 @@ def measure(nproc: int, task: str, num_envs: int, iterations: int, warmup: int, 
     rows = read_rows(run_dir / "progress.csv")
     rate, timed = steady_rate(rows, warmup)
     target_steps, target_s = time_to_success(rows, target) if target is not None else (None, None)
-    first_gpu = torch.device("cuda:0" if device.startswith("cuda") else "cpu")
+    first_gpu = torch.device("cuda:0" if device == "cuda" else "cpu")
     return {
-        "task": task, "device": device_name(first_gpu), "backend": "warp" if device.startswith("cuda") else "mujoco",
+        "task": task, "device": device_name(first_gpu), "backend": "warp" if device == "cuda" else "mujoco",
         "world_size": nproc, "num_envs_per_rank": num_envs, "num_envs_total": nproc * num_envs,
         "train_steps_per_s": round(rate, 1), "train_steps_per_s_per_rank": round(rate / nproc, 1),
         "iterations": iterations, "iterations_timed": timed, "threads_per_rank": threads,
