@@ -112,7 +112,7 @@ def measure(nproc: int, task: str, num_envs: int, iterations: int, warmup: int, 
         "task": task, "device": device_name(first_gpu), "backend": "warp" if device == "cuda" else "mujoco",
         "world_size": nproc, "num_envs_per_rank": num_envs, "num_envs_total": nproc * num_envs,
         "train_steps_per_s": round(rate, 1), "train_steps_per_s_per_rank": round(rate / nproc, 1),
-        "iterations": iterations, "iterations_timed": timed, "threads_per_rank": threads,
+        "iterations": iterations, "iterations_run": len(rows), "iterations_timed": timed, "threads_per_rank": threads,
         "target_training_success": target, "env_steps_to_target": target_steps, "wall_s_to_target": target_s,
         "overrides": overrides, "command": command, "versions": versions(),
     }
@@ -132,7 +132,7 @@ def markdown(rows: list[dict]) -> str:
         if r["target_training_success"] is None:
             return "-"
         if r["wall_s_to_target"] is None:
-            return f"not reached in {r['iterations']} it"
+            return f"not reached in {r['iterations_run']} it"
         return f"{r['wall_s_to_target'] / 60:.1f} min, {r['env_steps_to_target'] / 1e6:.1f} M steps"
 
     header = ["device", "backend", "ranks", "envs per rank", "envs in all", "train steps/s", "per rank",

@@ -113,7 +113,8 @@ def test_scaling_table_runs_one_and_two_cpu_ranks(tmp_path):
                          "train.num_steps_per_env=8"]) == 0
     rows = json.loads(out.read_text())
     assert [(r["world_size"], r["num_envs_total"]) for r in rows] == [(1, 4), (2, 8)]
-    assert all(r["train_steps_per_s"] > 0 and r["iterations_timed"] == 2 and r["backend"] == "mujoco" for r in rows)
+    assert all(r["train_steps_per_s"] > 0 and r["iterations_run"] == 3 and r["iterations_timed"] == 2
+               and r["backend"] == "mujoco" for r in rows)
     assert rows[0]["efficiency"] == 1.0 and rows[0]["command"].startswith("python -m dexloco.scaling --device cpu")
     assert all(r["wall_s_to_target"] is None for r in rows), "no policy succeeds everywhere in 3 iterations"
     assert rows[1]["train_steps_per_s_per_rank"] == pytest.approx(rows[1]["train_steps_per_s"] / 2, abs=0.1)
