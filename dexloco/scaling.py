@@ -11,7 +11,9 @@ device, backend, world size, envs per rank and in all, env steps/s, the rate per
 efficiency against one rank measured in the same call. ``--target-success F`` adds the wall time
 and env steps (warm-up included) until the training success rate first reaches F: run that from
 scratch with enough iterations, or ``max_minutes=M`` to cap each run. Prints a table, writes JSON
-(+ Markdown) after every rank count so that a call cut short keeps what it measured.
+(+ Markdown) after every rank count so that a call cut short keeps what it measured. The runs'
+directories (config, progress.csv, checkpoints) are scratch unless ``--keep DIR`` names a new
+or empty directory for them.
 
 On CPU the ranks share the machine's cores: each gets ``cores // N`` physics threads and as many
 torch threads, so the table says what splitting one machine into processes costs, not what more
@@ -21,6 +23,7 @@ machines would give.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shlex
 import subprocess
@@ -159,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads-per-rank", type=int, metavar="K",
                         help="CPU only: physics and torch threads of each rank (default: cores // ranks)")
     parser.add_argument("--out", help="write the rows as JSON here (and a .md beside it)")
+    parser.add_argument("--keep", metavar="DIR", help="keep the runs' directories under DIR (new or empty) "
+                                                      "instead of a scratch directory")
     parser.add_argument("overrides", nargs="*", help="train.py overrides for every run (env keys, train.KEY)")
     args = parser.parse_args(argv)
     command = "python -m dexloco.scaling " + shlex.join(sys.argv[1:] if argv is None else argv)
@@ -183,10 +188,13 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"{key}= is set by dexloco.scaling itself: {SET_HERE[key]}")
     if args.threads_per_rank is not None and (args.device != "cpu" or args.threads_per_rank < 1):
         parser.error("--threads-per-rank is a positive count, for --device cpu")
+    keep = Path(args.keep) if args.keep else None
+    if keep is not None and (keep.is_file() or (keep.is_dir() and any(keep.iterdir()))):
+        parser.error(f"--keep {keep} must be a new or empty directory")
     out = Path(args.out) if args.out else None
     rows: list[dict] = []
     start = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="dexloco_scaling_") as scratch:
+    with (contextlib.nullcontext(str(keep)) if keep else tempfile.TemporaryDirectory(prefix="dexloco_scaling_")) as scratch:
         for k, n in enumerate(args.nproc):
             elapsed = time.perf_counter() - start
             eta = "" if k == 0 else f", ETA {elapsed / k * (len(args.nproc) - k):.0f} s"

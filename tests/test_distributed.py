@@ -98,6 +98,7 @@ def test_progress_rows_give_the_steady_rate_and_the_time_to_a_success_rate(tmp_p
     (["--nproc", "0"], "must be positive"),
     (["--target-success", "1.5"], "must lie in (0, 1]"),
     (["num_envs=8"], "num_envs= is set by dexloco.scaling itself: use --num-envs"),
+    (["--keep", str(ROOT)], "must be a new or empty directory"),
 ])
 def test_scaling_refuses_bad_arguments(args, message, tmp_path):
     res = subprocess.run([sys.executable, "-m", "dexloco.scaling", "--device", "cpu", *args], capture_output=True,
@@ -110,7 +111,7 @@ def test_scaling_table_runs_one_and_two_cpu_ranks(tmp_path):
     out = tmp_path / "scaling.json"
     assert scaling_main(["--device", "cpu", "--nproc", "1", "2", "--num-envs", "4", "--iterations", "3",
                          "--warmup", "1", "--target-success", "1.0", "--out", str(out),
-                         "train.num_steps_per_env=8"]) == 0
+                         "--keep", str(tmp_path / "runs"), "train.num_steps_per_env=8"]) == 0
     rows = json.loads(out.read_text())
     assert [(r["world_size"], r["num_envs_total"]) for r in rows] == [(1, 4), (2, 8)]
     assert all(r["train_steps_per_s"] > 0 and r["iterations_run"] == 3 and r["iterations_timed"] == 2
@@ -121,3 +122,5 @@ def test_scaling_table_runs_one_and_two_cpu_ranks(tmp_path):
     assert rows[1]["threads_per_rank"] == max(1, (os.cpu_count() or 1) // 2)
     assert "| 2 | 4 | 8 |" in out.with_suffix(".md").read_text()
     assert "not reached in 3 it" in out.with_suffix(".md").read_text()
+    kept = sorted(p.parent.name.rsplit("_", 1)[-1] for p in (tmp_path / "runs").glob("confined_hier/*/progress.csv"))
+    assert kept == ["1", "2"], "--keep holds both runs' directories"
