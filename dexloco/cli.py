@@ -37,10 +37,23 @@ def markdown_table(header: list[str], rows: list[list[object]]) -> str:
     return "".join("| " + " | ".join(str(cell) for cell in line) + " |\n" for line in lines)
 
 
-def run_main(main) -> None:
-    """Run ``main(argv)``; turn the expected failures into one line and a non-zero exit."""
+HELP_WORDS = ("-h", "--help", "help")
+OVERRIDES_HELP = """Any other key=value word overrides a config field, strictly: env fields as they are
+(rewards.collision.weight=-2, sim.backend=mujoco), runner / PPO / network fields under train.
+(train.algorithm.learning_rate=3e-4). cfg/base.py holds every field and its default, cfg/tasks.py
+each task's own values, and a run's config.json the values it ran with."""
+
+
+def run_main(main: Callable[[list[str]], int]) -> None:
+    """Run ``main(argv)``; turn the expected failures into one line and a non-zero exit.
+
+    ``-h``, ``--help`` or ``help`` anywhere prints the calling script's usage (its docstring)."""
+    argv = sys.argv[1:]
+    if any(word in HELP_WORDS for word in argv):
+        print((sys.modules[main.__module__].__doc__ or "").strip() + "\n\n" + OVERRIDES_HELP)
+        sys.exit(0)
     try:
-        sys.exit(main(sys.argv[1:]))
+        sys.exit(main(argv))
     except (UsageError, ConfigError, registry.UnknownTaskError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)

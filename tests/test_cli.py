@@ -283,6 +283,16 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, script, args, messag
     assert tree(tmp_path) == before
 
 
+@pytest.mark.parametrize("script,first_line", [("train.py", "Train a dexloco task"), ("play.py", "Replay a checkpoint"),
+                                               ("benchmark.py", "The paper's evaluation")])
+def test_help_prints_usage_and_runs_nothing(tmp_path, script, first_line):
+    res = subprocess.run([sys.executable, str(ROOT / script), "task=confined_hier", "--help"], capture_output=True,
+                         text=True, timeout=120, cwd=tmp_path)
+    assert res.returncode == 0 and res.stdout.startswith(first_line), res.stderr[-1500:]
+    assert f"python {script}" in res.stdout and "cfg/base.py" in res.stdout
+    assert not any(tmp_path.iterdir()), "help writes nothing"
+
+
 def test_corrupt_and_foreign_checkpoints(trained, tmp_path):
     _, run_dir, _ = trained
     torn = tmp_path / "torn.pt"
