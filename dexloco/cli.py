@@ -13,6 +13,7 @@ import json
 import os
 import sys
 import tempfile
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,6 +128,14 @@ def write_rows(out: Path, rows: list[dict], markdown: Callable[[list[dict]], str
     """``rows`` as JSON at ``out`` and as ``markdown``'s table beside it (``.md``), each atomically."""
     atomic_write_json(out, rows)
     atomic_write_bytes(out.with_suffix(".md"), markdown(rows).encode())
+
+
+def announce(k: int, total: int, started: float, what: str) -> None:
+    """The progress line of item ``k`` (from 0) of ``total`` in a long measuring loop, on stderr:
+    ``[k+1/total] what (S s so far, ETA E s) ...``, the ETA from the mean time of the items done."""
+    elapsed = time.perf_counter() - started
+    eta = "" if k == 0 else f", ETA {elapsed / k * (total - k):.0f} s"
+    print(f"[{k + 1}/{total}] {what} ({elapsed:.0f} s so far{eta}) ...", file=sys.stderr, flush=True)
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:

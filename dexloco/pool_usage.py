@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -82,7 +83,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import shipped_checkpoint, write_rows
+    from dexloco.cli import announce, shipped_checkpoint, write_rows
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.pool_usage", description=__doc__.split("\n")[0])
     parser.add_argument("--checkpoint", default=str(shipped_checkpoint("confined_hier") or ""),
@@ -98,9 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     if not Path(args.checkpoint).is_file():
         parser.error(f"checkpoint not found: {args.checkpoint}")
     rows = []
+    start = time.perf_counter()
     for k, regime in enumerate(args.regimes):
-        print(f"[{k + 1}/{len(args.regimes)}] {regime}: {args.num_envs} envs × {args.steps} steps ...",
-              file=sys.stderr, flush=True)
+        announce(k, len(args.regimes), start, f"{regime}: {args.num_envs} envs × {args.steps} steps")
         rows.append(measure(regime, args.checkpoint, args.num_envs, args.steps, args.device))
     defaults = SimCfg()
     print(markdown(rows) + f"\nconfigured defaults: sim.nconmax={defaults.nconmax} sim.njmax={defaults.njmax}")

@@ -147,7 +147,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import write_rows
+    from dexloco.cli import announce, write_rows
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.scaling", description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="confined_hier")
@@ -196,10 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     with (contextlib.nullcontext(str(keep)) if keep else tempfile.TemporaryDirectory(prefix="dexloco_scaling_")) as scratch:
         for k, n in enumerate(args.nproc):
-            elapsed = time.perf_counter() - start
-            eta = "" if k == 0 else f", ETA {elapsed / k * (len(args.nproc) - k):.0f} s"
-            print(f"[{k + 1}/{len(args.nproc)}] {n} rank(s) x {args.num_envs} envs on {args.device} "
-                  f"({elapsed:.0f} s so far{eta}) ...", file=sys.stderr, flush=True)
+            announce(k, len(args.nproc), start, f"{n} rank(s) x {args.num_envs} envs on {args.device}")
             try:
                 rows.append(measure(n, args.task, args.num_envs, args.iterations, args.warmup, args.device,
                                     args.overrides, Path(scratch), args.target_success, command,

@@ -182,7 +182,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import atomic_write_json, write_rows
+    from dexloco.cli import announce, atomic_write_json, write_rows
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.throughput", description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="confined_hier")
@@ -218,8 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[dict] = []
     start = time.perf_counter()
     for k, n in enumerate(args.num_envs):
-        print(f"[{k + 1}/{len(args.num_envs)}] {n} envs on {args.device} ({time.perf_counter() - start:.0f} s so far) ...",
-              file=sys.stderr, flush=True)
+        announce(k, len(args.num_envs), start, f"{n} envs on {args.device}")
         rows.append(measure(args.task, n, args.device, args.sim_steps, args.env_steps, args.train_iterations,
                             train_overrides=train_over, env_overrides=env_over))
         print(markdown(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
