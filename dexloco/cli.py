@@ -130,6 +130,13 @@ def write_rows(out: Path, rows: list[dict], markdown: Callable[[list[dict]], str
     atomic_write_bytes(out.with_suffix(".md"), markdown(rows).encode())
 
 
+def print_rows(out: Path | None, rows: list[dict], markdown: Callable[[list[dict]], str]) -> None:
+    """The measuring tools' last words: the table, and where ``write_rows`` put it."""
+    print(markdown(rows))
+    if out:
+        print(f"wrote {out} and {out.with_suffix('.md')}")
+
+
 def announce(k: int, total: int, started: float, what: str) -> None:
     """The progress line of item ``k`` (from 0) of ``total`` in a long measuring loop, on stderr:
     ``[k+1/total] what (S s so far, ETA E s) ...``, the ETA from the mean time of the items done."""

@@ -147,7 +147,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import announce, write_rows
+    from dexloco.cli import announce, print_rows, write_rows
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.scaling", description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="confined_hier")
@@ -207,9 +207,7 @@ def main(argv: list[str] | None = None) -> int:
             rows = with_efficiency(rows)
             if out:
                 write_rows(out, rows, markdown)
-    print(markdown(rows))
-    if out:
-        print(f"wrote {out} and {out.with_suffix('.md')}")
+    print_rows(out, rows, markdown)
     return 0
 
 

@@ -182,7 +182,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import announce, atomic_write_json, write_rows
+    from dexloco.cli import announce, atomic_write_json, print_rows, write_rows
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.throughput", description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="confined_hier")
@@ -225,9 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         gc.collect()
         if out:  # after every size, so that a run cut short keeps what it measured
             write_rows(out, earlier + rows, markdown)
-    print(markdown(rows))
-    if out:
-        print(f"wrote {out} and {out.with_suffix('.md')}")
+    print_rows(out, rows, markdown)
     return 0
 
 
