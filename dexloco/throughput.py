@@ -5,8 +5,9 @@
 For each size it builds the task on hard terrain, then times (1) the decimated physics step
 alone (CUDA graph on GPU), (2) ``env.step`` with random actions (physics, contacts,
 observations, rewards, planner, resets), (3) rsl-rl's ``OnPolicyRunner.learn`` (rollout + PPO
-update), and the planner's share of the env step. Timings synchronise the device only around
-each timed block. Prints a table and writes JSON rows with the device name and versions.
+update), the planner's share of the env step, and (in a separate pass) the shares of a training
+iteration spent in env steps, PPO updates and the rest. Timings synchronise the device only
+around each timed block. Prints a table and writes JSON rows with the device name and versions.
 
     python -m dexloco.throughput --graph-parity 512 --out results/graph_parity.json
 
@@ -69,6 +70,40 @@ def _as_graph(fn, device: torch.device):
     return graph.replay
 
 
+def loop_split(runner, iterations: int, device: torch.device) -> dict[str, float]:
+    """Shares of a training iteration's time: the env steps, the PPO updates, and the rest (the
+    policy's actions, rollout storage, rsl-rl's bookkeeping).
+
+    A separate pass from the timed one, since it synchronises the device around every env step
+    and every update, which a host-bound loop pays for; the shares are what it is for.
+    """
+    spent = {"env_step": 0.0, "ppo_update": 0.0}
+
+    def timed(name: str, fn):
+        def wrapper(*args, **kwargs):
+            _sync(device)
+            start = time.perf_counter()
+            result = fn(*args, **kwargs)
+            _sync(device)
+            spent[name] += time.perf_counter() - start
+            return result
+        return wrapper
+
+    # instance attributes shadow the methods; object.__setattr__ because env wrappers forward
+    # attribute writes to the env they wrap, whose step would then call the wrapper's in a loop
+    patched = [(runner.env, "step", "env_step"), (runner.alg, "update", "ppo_update")]
+    for obj, method, name in patched:
+        object.__setattr__(obj, method, timed(name, getattr(obj, method)))
+    try:
+        total = _timed(lambda: runner.learn(iterations), 1, device)
+    finally:
+        for obj, method, _ in patched:
+            vars(obj).pop(method)
+    shares = {name: round(t / total, 4) for name, t in spent.items()}
+    shares["other"] = round(1.0 - sum(shares.values()), 4)
+    return shares
+
+
 def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: int, train_iterations: int,
             level: str = "hard", train_overrides: dict | None = None, env_overrides: dict | None = None) -> dict:
     from rsl_rl.runners import OnPolicyRunner
@@ -105,6 +140,7 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
     runner.learn(train_iterations)
     _sync(dev)
     train_time = time.perf_counter() - start
+    split = loop_split(runner, train_iterations, dev)
     train_steps = train_iterations * train_cfg["num_steps_per_env"] * num_envs
     row = {
         "task": task, "level": level, "device": device_name(dev), "backend": base.backend, "num_envs": num_envs,
@@ -113,6 +149,7 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         "env_steps_per_s": round(env_steps * num_envs / env_time, 1),
         "train_steps_per_s": round(train_steps / train_time, 1),
         "planner_share_of_env_step": round(planner_time / env_time, 4),
+        "train_loop_split": split,
         "gpu_mem_gb": gpu_mem_gb(dev),
         "torch_peak_mem_gb": round(torch.cuda.max_memory_allocated(dev) / 2**30, 3) if dev.type == "cuda" else None,
         "solver_iterations": int(sim.mj_model.opt.iterations), "decimation": sim.decimation,
@@ -172,11 +209,12 @@ def graph_parity(task: str, num_envs: int, device: str, steps: int = 60, seed: i
 def markdown(rows: list[dict]) -> str:
     from dexloco.cli import markdown_table
 
-    header = ["device", "envs", "sim env-steps/s", "env steps/s", "train steps/s", "planner share", "GPU mem (GB)",
-              "env step as a CUDA graph"]
+    header = ["device", "envs", "sim env-steps/s", "env steps/s", "train steps/s", "planner share",
+              "PPO update share of training", "GPU mem (GB)", "env step as a CUDA graph"]
     return markdown_table(header, [
         [r["device"], r["num_envs"], f"{r['sim_steps_per_s']:,.0f}", f"{r['env_steps_per_s']:,.0f}",
          f"{r['train_steps_per_s']:,.0f}", f"{100 * r['planner_share_of_env_step']:.1f} %",
+         f"{100 * r['train_loop_split']['ppo_update']:.0f} %" if "train_loop_split" in r else "-",
          r["gpu_mem_gb"] if r["gpu_mem_gb"] is not None else "-", "yes" if r.get("env_step_cuda_graph") else "no"]
         for r in rows])
 

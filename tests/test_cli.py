@@ -358,6 +358,10 @@ def test_throughput_benchmark_runs_on_cpu(tmp_path):
     for key in ("device", "sim_steps_per_s", "env_steps_per_s", "train_steps_per_s", "gpu_mem_gb", "versions"):
         assert key in rows[0]
     assert rows[0]["train_overrides"] == {"num_steps_per_env": "4"}
+    split = rows[0]["train_loop_split"]
+    assert set(split) == {"env_step", "ppo_update", "other"}
+    assert split["env_step"] > 0 and split["ppo_update"] > 0 and split["other"] >= -1e-3
+    assert abs(sum(split.values()) - 1.0) < 1e-3
     assert "| device |" in out.with_suffix(".md").read_text()
 
 
