@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 
 @dataclass
@@ -203,6 +204,10 @@ class TrainCfg:
     experiment_name: str = ""
     run_name: str = ""
     init_std: float = 1.0
+    # rsl-rl's torch.compile of the actor and critic (not in the paper; off by default): fewer
+    # kernel launches in a host-bound update. Its CUDA-graph modes are not offered: rsl-rl
+    # rejects them, since a replay overwrites the previous call's outputs.
+    torch_compile_mode: Literal["default", "max-autotune-no-cudagraphs"] | None = None
     algorithm: PPOCfg = field(default_factory=PPOCfg)
     actor: NetworkCfg = field(default_factory=NetworkCfg)
     critic: NetworkCfg = field(default_factory=NetworkCfg)
@@ -228,6 +233,7 @@ class TrainCfg:
             "critic": critic,
             "logger": "tensorboard",
             "check_for_nan": True,
+            "torch_compile_mode": self.torch_compile_mode,
         }
 
 

@@ -116,6 +116,10 @@ def coerce(value: Any, tp: Any, key: str) -> Any:
             if isinstance(value, dict):
                 return from_dict(tp, value, key + ".")
             raise ValueError
+        if origin is typing.Literal:
+            if value in typing.get_args(tp):
+                return value
+            raise ValueError
         if origin in (typing.Union, types.UnionType):
             for option in typing.get_args(tp):
                 try:
@@ -135,6 +139,8 @@ def coerce(value: Any, tp: Any, key: str) -> Any:
 
 
 def _type_name(tp: Any) -> str:
+    if typing.get_origin(tp) is typing.Literal:
+        return "value; choose one of " + ", ".join(repr(a) for a in typing.get_args(tp))
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
 

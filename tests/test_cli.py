@@ -66,6 +66,19 @@ def test_resume_continues(trained, tmp_path):
     assert [(int(r[0]), int(r[1])) for r in rows] == [(0, 64), (1, 128), (2, 160)], "the curve keeps its history"
 
 
+def test_compiled_training_saves_plain_checkpoints(tmp_path):
+    """With torch.compile on, checkpoints still carry the plain modules' keys, so resume, play.py
+    and benchmark.py load them without it."""
+    res = run("train.py", "task=confined_hier", "max_iterations=1", f"log_root={tmp_path}",
+              "train.torch_compile_mode=default", *SMALL)
+    assert res.returncode == 0, res.stderr[-2000:]
+    run_dir = next((tmp_path / "confined_hier").iterdir())
+    assert json.loads((run_dir / "config.json").read_text())["train"]["torch_compile_mode"] == "default"
+    saved = torch.load(run_dir / "model_0.pt", weights_only=False)
+    keys = [*saved["actor_state_dict"], *saved["critic_state_dict"]]
+    assert keys and not any("_orig_mod" in k for k in keys)
+
+
 def test_goal_curriculum_survives_resume(tmp_path):
     res = run("train.py", "task=confined_e2e", "max_iterations=1", f"log_root={tmp_path / 'a'}", *SMALL)
     assert res.returncode == 0, res.stderr[-2000:]

@@ -366,6 +366,13 @@ def test_config_overrides_are_strict():
     assert back == out
 
 
+def test_train_config_compile_mode_is_checked():
+    assert registry.make_train_cfg("confined_hier")["torch_compile_mode"] is None, "off unless asked for"
+    assert registry.make_train_cfg("confined_hier", {"torch_compile_mode": "default"})["torch_compile_mode"] == "default"
+    with pytest.raises(ConfigError, match="'torch_compile_mode'.*choose one of 'default'"):
+        registry.make_train_cfg("confined_hier", {"torch_compile_mode": "reduce-overhead"})  # rsl-rl rejects it late
+
+
 def test_registry():
     assert set(TASKS) <= set(registry.task_names())
     with pytest.raises(KeyError, match="known tasks: confined_e2e, confined_hier, confined_param"):
