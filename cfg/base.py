@@ -208,9 +208,20 @@ class TrainCfg:
     # kernel launches in a host-bound update. Its CUDA-graph modes are not offered: rsl-rl
     # rejects them, since a replay overwrites the previous call's outputs.
     torch_compile_mode: Literal["default", "max-autotune-no-cudagraphs"] | None = None
+    # the PPO update (dexloco/ppo.py): rsl-rl's own; the same mathematics without host reads,
+    # op by op ("eager"); or that, each minibatch replayed as a CUDA graph (op by op on the CPU)
+    ppo_update: Literal["rsl_rl", "eager", "cuda_graph"] = "cuda_graph"
     algorithm: PPOCfg = field(default_factory=PPOCfg)
     actor: NetworkCfg = field(default_factory=NetworkCfg)
     critic: NetworkCfg = field(default_factory=NetworkCfg)
+
+    def _algorithm(self) -> dict:
+        from dexloco.config import to_dict
+
+        if self.ppo_update == "rsl_rl":
+            return {"class_name": "PPO", **to_dict(self.algorithm)}
+        return {"class_name": "dexloco.ppo:DevicePPO", "cuda_graph": self.ppo_update == "cuda_graph",
+                **to_dict(self.algorithm)}
 
     def to_rsl_rl(self) -> dict:
         """The dict rsl-rl's OnPolicyRunner takes."""
@@ -228,7 +239,7 @@ class TrainCfg:
             "run_name": self.run_name,
             "seed": self.seed,
             "obs_groups": {"actor": ["policy"], "critic": ["critic"]},
-            "algorithm": {"class_name": "PPO", **to_dict(self.algorithm)},
+            "algorithm": self._algorithm(),
             "actor": actor,
             "critic": critic,
             "logger": "tensorboard",

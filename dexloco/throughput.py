@@ -155,6 +155,8 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         "solver_iterations": int(sim.mj_model.opt.iterations), "decimation": sim.decimation,
         "train_overrides": train_overrides or {}, "env_overrides": env_overrides or {},
         "env_step_cuda_graph": graphed,
+        "ppo_update": ppo_update_mode(train_cfg["algorithm"]),
+        "ppo_update_cuda_graph": bool(getattr(runner.alg, "graph_active", False)),
         "torch_threads": torch.get_num_threads(),
         "versions": versions(),
     }
@@ -206,17 +208,33 @@ def graph_parity(task: str, num_envs: int, device: str, steps: int = 60, seed: i
             "eager_vs_eager": drift(runs["eager_a"], runs["eager_b"]), "versions": versions()}
 
 
+def ppo_update_mode(algorithm: dict) -> str:
+    """``train.ppo_update`` from the rsl-rl algorithm dict it produced (cfg/base.py)."""
+    if algorithm["class_name"] == "PPO":
+        return "rsl_rl"
+    return "cuda_graph" if algorithm.get("cuda_graph") else "eager"
+
+
 def markdown(rows: list[dict]) -> str:
     from dexloco.cli import markdown_table
 
     header = ["device", "envs", "sim env-steps/s", "env steps/s", "train steps/s", "planner share",
-              "PPO update share of training", "GPU mem (GB)", "env step as a CUDA graph"]
+              "PPO update share of training", "GPU mem (GB)", "env step as a CUDA graph", "PPO update"]
     return markdown_table(header, [
         [r["device"], r["num_envs"], f"{r['sim_steps_per_s']:,.0f}", f"{r['env_steps_per_s']:,.0f}",
          f"{r['train_steps_per_s']:,.0f}", f"{100 * r['planner_share_of_env_step']:.1f} %",
          f"{100 * r['train_loop_split']['ppo_update']:.0f} %" if "train_loop_split" in r else "-",
-         r["gpu_mem_gb"] if r["gpu_mem_gb"] is not None else "-", "yes" if r.get("env_step_cuda_graph") else "no"]
+         r["gpu_mem_gb"] if r["gpu_mem_gb"] is not None else "-", "yes" if r.get("env_step_cuda_graph") else "no",
+         _update_label(r)]
         for r in rows])
+
+
+def _update_label(row: dict) -> str:
+    # rows from before train.ppo_update existed ran rsl-rl's own update
+    mode = row.get("ppo_update", "rsl_rl")
+    if mode == "cuda_graph" and not row.get("ppo_update_cuda_graph"):
+        return "cuda_graph (ran op by op)"
+    return mode
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -375,7 +375,10 @@ def test_throughput_benchmark_runs_on_cpu(tmp_path):
     assert set(split) == {"env_step", "ppo_update", "other"}
     assert split["env_step"] > 0 and split["ppo_update"] > 0 and split["other"] >= -1e-3
     assert abs(sum(split.values()) - 1.0) < 1e-3
-    assert "| device |" in out.with_suffix(".md").read_text()
+    # the default update on a CPU: ours, op by op (a CUDA graph needs CUDA), and the table says so
+    assert rows[0]["ppo_update"] == "cuda_graph" and rows[0]["ppo_update_cuda_graph"] is False
+    table = out.with_suffix(".md").read_text()
+    assert "| device |" in table and "cuda_graph (ran op by op)" in table
 
 
 def test_graph_parity_check_runs_on_cpu(tmp_path):

@@ -1,0 +1,105 @@
+"""Two PPO algorithms fed the same rollout, for comparing their updates (tests/test_ppo.py).
+
+Without pytest, so that the CUDA half can also run on a GPU host that lacks it:
+``python -c "from tests.ppo_parity import cuda_report; print(cuda_report())"``.
+"""
+
+from __future__ import annotations
+
+import torch
+from rsl_rl.algorithms import PPO
+from rsl_rl.models import MLPModel
+from rsl_rl.storage import RolloutStorage
+from tensordict import TensorDict
+
+from dexloco.ppo import DevicePPO
+
+NUM_ENVS, STEPS, ACTIONS = 64, 8, 4
+
+
+def make_ppo(kind: str, device: str = "cpu", **ppo_kwargs) -> PPO:
+    """``kind``: "rsl_rl", "eager" or "cuda_graph"; the same seed gives the same networks."""
+    torch.manual_seed(0)
+    obs = TensorDict({"policy": torch.zeros(NUM_ENVS, 10), "critic": torch.zeros(NUM_ENVS, 13)},
+                     batch_size=[NUM_ENVS], device=device)
+    groups = {"actor": ["policy"], "critic": ["critic"]}
+    actor = MLPModel(obs, groups, "actor", ACTIONS, hidden_dims=(32, 32), obs_normalization=True,
+                     distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0})
+    critic = MLPModel(obs, groups, "critic", 1, hidden_dims=(32, 32), obs_normalization=True)
+    storage = RolloutStorage("rl", NUM_ENVS, STEPS, obs, [ACTIONS], device)
+    kwargs = dict(num_learning_epochs=3, num_mini_batches=4, device=device, **ppo_kwargs)
+    if kind == "rsl_rl":
+        return PPO(actor.to(device), critic.to(device), storage, **kwargs)
+    return DevicePPO(actor.to(device), critic.to(device), storage, cuda_graph=kind == "cuda_graph", **kwargs)
+
+
+def rollout(alg: PPO, seed: int) -> None:
+    """A reproducible rollout: observations and rewards from ``seed``, actions from the policy."""
+    gen = torch.Generator().manual_seed(seed)
+    device = alg.device
+
+    def observe() -> TensorDict:
+        return TensorDict({"policy": torch.randn(NUM_ENVS, 10, generator=gen),
+                           "critic": torch.randn(NUM_ENVS, 13, generator=gen)}, batch_size=[NUM_ENVS]).to(device)
+
+    torch.manual_seed(seed)
+    obs = observe()
+    with torch.inference_mode():
+        for _ in range(STEPS):
+            actions = alg.act(obs)
+            obs = observe()
+            rewards = (actions.sum(-1).cpu() * 0.1 + torch.randn(NUM_ENVS, generator=gen)).to(device)
+            dones = (torch.rand(NUM_ENVS, generator=gen) < 0.1).to(device)
+            alg.process_env_step(obs, rewards, dones, {"time_outs": torch.zeros_like(dones)})
+        alg.compute_returns(obs)
+
+
+def updated(alg: PPO, iterations: int = 2) -> dict:
+    """Rollouts and updates; the parameters, optimiser moments, learning rates and losses after."""
+    history = []
+    for it in range(iterations):
+        rollout(alg, seed=10 + it)
+        torch.manual_seed(100 + it)
+        losses, stats = alg.update()
+        history.append((losses, stats))
+    params = {f"actor.{k}": v.detach().cpu().clone() for k, v in alg.actor.state_dict().items()}
+    params.update({f"critic.{k}": v.detach().cpu().clone() for k, v in alg.critic.state_dict().items()})
+    moments = [s["exp_avg_sq"].detach().cpu().clone() for s in alg.optimizer.state.values()]
+    return {"params": params, "moments": moments, "history": history}
+
+
+def largest_gap(a: dict, b: dict) -> dict[str, float]:
+    """The largest differences between two :func:`updated` results."""
+    param_gap = max((a["params"][k] - b["params"][k]).abs().max().item() for k in a["params"])
+    moment_gap = max((x - y).abs().max().item() for x, y in zip(a["moments"], b["moments"]))
+    loss_gap = max(abs(la[k] - lb[k]) / max(abs(la[k]), 1e-8)
+                   for (la, _), (lb, _) in zip(a["history"], b["history"]) for k in la)
+    lr_gap = max(abs(sa["Optimizer/learning_rate"] - sb["Optimizer/learning_rate"]) / sa["Optimizer/learning_rate"]
+                 for (_, sa), (_, sb) in zip(a["history"], b["history"]))
+    return {"params": param_gap, "moments": moment_gap, "losses_rel": loss_gap, "lr_rel": lr_gap}
+
+
+def cuda_report() -> dict:
+    """On CUDA: rsl-rl's update against ours op by op and replayed as a graph, with the graph's
+    state, and whether the eager update read anything back to the host (torch's sync debug mode)."""
+    kwargs = dict(learning_rate=3e-3, desired_kl=0.002)
+    ref = updated(make_ppo("rsl_rl", "cuda", **kwargs))
+    eager_alg = make_ppo("eager", "cuda", **kwargs)
+    rollout(eager_alg, seed=7)
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        eager_alg._data = eager_alg._flat_storage()
+        idx = torch.arange(NUM_ENVS * STEPS // 4, device="cuda")
+        eager_alg._minibatch(idx)  # raises if an op reads a value back to the host
+        minibatch_reads_host = False
+    except RuntimeError:
+        minibatch_reads_host = True
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+    eager = updated(make_ppo("eager", "cuda", **kwargs))
+    graph_alg = make_ppo("cuda_graph", "cuda", **kwargs)
+    graphed = updated(graph_alg)
+    return {"eager_vs_rsl_rl": largest_gap(ref, eager), "graph_vs_rsl_rl": largest_gap(ref, graphed),
+            "graph_active": graph_alg.graph_active, "graph_failed": graph_alg._graph_failed,
+            "eager_minibatch_reads_host": minibatch_reads_host,
+            "learning_rates": [s["Optimizer/learning_rate"] for _, s in ref["history"]]}

@@ -1,0 +1,89 @@
+"""dexloco.ppo.DevicePPO against rsl-rl's PPO: the same update, and checkpoints both can load."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from rsl_rl.algorithms import PPO
+
+from cfg.base import TrainCfg
+from dexloco.config import ConfigError, apply_overrides
+from dexloco.ppo import DevicePPO
+from tests.ppo_parity import cuda_report, largest_gap, make_ppo, rollout, updated
+
+VARIANTS = {
+    "adaptive": dict(learning_rate=3e-3, desired_kl=0.002),
+    "fixed, plain value loss, per-minibatch advantages": dict(
+        schedule="fixed", use_clipped_value_loss=False, normalize_advantage_per_mini_batch=True),
+}
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_eager_update_matches_rsl_rl(variant: str) -> None:
+    kwargs = VARIANTS[variant]
+    ref = updated(make_ppo("rsl_rl", **kwargs))
+    ours = updated(make_ppo("eager", **kwargs))
+    gap = largest_gap(ref, ours)
+    assert gap["params"] < 1e-5 and gap["moments"] < 1e-7, gap
+    assert gap["losses_rel"] < 1e-4 and gap["lr_rel"] < 1e-6, gap
+    moved = max((ref["params"][k] - make_ppo("rsl_rl", **kwargs).actor.state_dict()[k.removeprefix("actor.")]).abs().max()
+                for k in ref["params"] if k.startswith("actor.mlp"))
+    assert moved > 1e-3  # the update did train
+    rates = [s["Optimizer/learning_rate"] for _, s in ref["history"]]
+    if kwargs.get("schedule", "adaptive") == "adaptive":
+        assert rates[-1] != pytest.approx(3e-3)  # the KL rule acted, so its device form is compared
+    else:
+        assert rates == [1e-3, 1e-3]
+
+
+def test_checkpoints_load_both_ways() -> None:
+    ours = make_ppo("eager")
+    rollout(ours, seed=1)
+    ours.update()
+    saved = ours.save()
+    groups = saved["optimizer_state_dict"]["param_groups"]
+    assert all(isinstance(g["lr"], float) and not g["capturable"] for g in groups)
+
+    theirs = make_ppo("rsl_rl")
+    theirs.load(saved, None, True)
+    assert theirs.learning_rate == pytest.approx(ours.learning_rate)
+    rollout(theirs, seed=2)
+    theirs.update()  # rsl-rl's own update runs on the state we wrote
+
+    again = make_ppo("eager")
+    again.load(theirs.save(), None, True)
+    assert again.optimizer.param_groups[0]["lr"] is again._lr
+    assert float(again._lr) == pytest.approx(theirs.learning_rate)
+    rollout(again, seed=3)
+    again.update()
+    steps = {float(state["step"]) for state in again.optimizer.state.values()}
+    assert steps == {3 * 12.0}  # three updates of 3 epochs x 4 minibatches: the count carried over
+
+
+def test_unsupported_settings_are_refused() -> None:
+    with pytest.raises(ValueError, match="capturable optimiser"):
+        make_ppo("eager", optimizer="sgd")
+    with pytest.raises(ConfigError, match="ppo_update"):
+        apply_overrides(TrainCfg(), {"ppo_update": "graph"})
+
+
+def test_train_config_selects_the_update() -> None:
+    assert TrainCfg().to_rsl_rl()["algorithm"]["class_name"] == "dexloco.ppo:DevicePPO"
+    assert TrainCfg().to_rsl_rl()["algorithm"]["cuda_graph"] is True
+    eager = apply_overrides(TrainCfg(), {"ppo_update": "eager"}).to_rsl_rl()["algorithm"]
+    assert eager["class_name"] == "dexloco.ppo:DevicePPO" and eager["cuda_graph"] is False
+    plain = apply_overrides(TrainCfg(), {"ppo_update": "rsl_rl"}).to_rsl_rl()["algorithm"]
+    assert plain["class_name"] == "PPO" and "cuda_graph" not in plain
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_graph_update_matches_rsl_rl() -> None:
+    report = cuda_report()
+    assert report["graph_active"] and report["graph_failed"] is None, report
+    assert not report["eager_minibatch_reads_host"], report
+    for gaps in (report["eager_vs_rsl_rl"], report["graph_vs_rsl_rl"]):
+        assert gaps["params"] < 1e-4 and gaps["lr_rel"] < 1e-5, report
+
+
+def test_device_ppo_is_a_ppo() -> None:
+    assert issubclass(DevicePPO, PPO)
