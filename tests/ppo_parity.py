@@ -103,3 +103,25 @@ def cuda_report() -> dict:
             "graph_active": graph_alg.graph_active, "graph_failed": graph_alg._graph_failed,
             "eager_minibatch_reads_host": minibatch_reads_host,
             "learning_rates": [s["Optimizer/learning_rate"] for _, s in ref["history"]]}
+
+
+def two_rank_worker(rank: int, store_path: str, kind: str, out_dir: str) -> None:
+    """One of two gloo ranks: its own rollouts (seeds differ by rank), distributed updates, and
+    its parameters and learning rates saved for the parent to compare."""
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"file://{store_path}", rank=rank, world_size=2)
+    try:
+        torch.set_num_threads(1)
+        alg = make_ppo(kind, learning_rate=3e-3, desired_kl=0.002,
+                       multi_gpu_cfg={"global_rank": rank, "local_rank": rank, "world_size": 2})
+        alg.broadcast_parameters()
+        history = []
+        for it in range(2):
+            rollout(alg, seed=10 + it + 1000 * rank)
+            torch.manual_seed(100 + it + 1000 * rank)
+            history.append(alg.update()[1]["Optimizer/learning_rate"])
+        params = {k: v.detach().clone() for k, v in alg.actor.state_dict().items()}
+        torch.save({"params": params, "rates": history}, f"{out_dir}/{kind}_{rank}.pt")
+    finally:
+        dist.destroy_process_group()

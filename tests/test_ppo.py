@@ -87,3 +87,20 @@ def test_cuda_graph_update_matches_rsl_rl() -> None:
 
 def test_device_ppo_is_a_ppo() -> None:
     assert issubclass(DevicePPO, PPO)
+
+
+def test_two_ranks_stay_in_step_and_match_rsl_rl(tmp_path) -> None:
+    """The several-GPU path on gloo: the KL all-reduced on the device gives every rank the same
+    learning rate, so the ranks' networks stay equal, and equal to rsl-rl's distributed update's."""
+    import torch.multiprocessing as mp
+
+    from tests.ppo_parity import two_rank_worker
+
+    for kind in ("rsl_rl", "eager"):
+        mp.spawn(two_rank_worker, args=(str(tmp_path / f"store_{kind}"), kind, str(tmp_path)), nprocs=2)
+    got = {(kind, r): torch.load(tmp_path / f"{kind}_{r}.pt") for kind in ("rsl_rl", "eager") for r in (0, 1)}
+    ours0, ours1, theirs0 = got["eager", 0], got["eager", 1], got["rsl_rl", 0]
+    assert ours0["rates"] == ours1["rates"] and ours0["rates"] == pytest.approx(theirs0["rates"], rel=1e-5)
+    for name, value in ours0["params"].items():
+        assert torch.equal(value, ours1["params"][name]), name
+        assert torch.allclose(value, theirs0["params"][name], atol=1e-5), name
