@@ -12,8 +12,9 @@ adaptation a ``torch.where``) and the losses summed on the device, read once per
 minibatch — gather, forward, KL test, losses, backward, clipping, Adam step — is a function of
 the minibatch's indices alone, so on CUDA it is captured once as a graph (rsl-rl's
 :class:`~rsl_rl.utils.CudaGraphCallable`, which its SAC uses the same way) and replayed, which
-takes the host's launch cost out of the update. The mathematics is rsl-rl's: the same losses,
-clipping, permutation and learning-rate rule; tests/test_ppo.py compares the two updates.
+takes the host's launch cost out of the update. The rollout's policy step (``act``: the actor's
+sample, the critic's value) is replayed the same way. The mathematics is rsl-rl's: the same
+losses, clipping, permutation and learning-rate rule; tests/test_ppo.py compares the two updates.
 
 Not covered (the constructor refuses them): recurrent models, RND and symmetry augmentation,
 which our tasks do not use; ``train.ppo_update=rsl_rl`` selects rsl-rl's own update for them.
@@ -62,6 +63,8 @@ class DevicePPO(PPO):
         self._graph_failed: str | None = None
         self._advantages: torch.Tensor | None = None
         self._data: dict[str, object] = {}
+        self._act_graph: CudaGraphCallable | None = None
+        self._act_failed: str | None = None
         self._install_device_lr()
 
     # -- optimiser state ---------------------------------------------------------------------
@@ -94,6 +97,41 @@ class DevicePPO(PPO):
         self.learning_rate = float(self.optimizer.param_groups[0]["lr"])
         self._install_device_lr()
         return resumed
+
+    # -- the rollout's policy step ---------------------------------------------------------------
+
+    @torch.no_grad()
+    def _policy_step(self, obs: TensorDict) -> dict[str, torch.Tensor]:
+        actions = self.actor(obs, stochastic_output=True)
+        mean, std = self.actor.output_distribution_params
+        return {"actions": actions, "values": self.critic(obs), "log_prob": self.actor.get_output_log_prob(actions),
+                "mean": mean, "std": std}
+
+    def act(self, obs: TensorDict) -> torch.Tensor:
+        """rsl-rl's ``act``; on CUDA its forward passes replay as one graph (launched 24 times an
+        iteration, some 60 small kernels each, they were a host-bound part of the rollout)."""
+        if not self.use_cuda_graph or self._act_failed is not None:
+            return super().act(obs)
+        if self._act_graph is None:
+            self._act_graph = CudaGraphCallable(self._policy_step, self.device)
+        graph = self._act_graph
+        capturing = graph.graph is None and graph.num_calls >= graph.num_warmup
+        try:
+            out = graph(obs)
+        except RuntimeError as err:
+            if not capturing:
+                raise
+            self._act_failed = f"{type(err).__name__}: {err}".splitlines()[0]
+            print(f"[dexloco] the policy step could not be captured as a CUDA graph ({self._act_failed}); "
+                  "running it op by op", file=sys.stderr, flush=True)
+            self._act_graph = None
+            return super().act(obs)
+        t = self.transition
+        t.hidden_states = (self.actor.get_hidden_state(), self.critic.get_hidden_state())
+        t.actions, t.values, t.actions_log_prob = out["actions"], out["values"], out["log_prob"]
+        t.distribution_params = (out["mean"], out["std"])
+        t.observations = obs
+        return t.actions
 
     # -- the update ----------------------------------------------------------------------------
 
@@ -162,7 +200,8 @@ class DevicePPO(PPO):
         torch.nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
         torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
         self.optimizer.step()
-        return {"losses": torch.stack([value_loss, surrogate_loss, entropy_loss]).detach().float()}
+        return {"losses": torch.stack([value_loss, surrogate_loss, entropy_loss]).detach().float(),
+                "mean_std": new_params[1].detach().mean().float()}
 
     def _step_fn(self, batch_size: int):
         """The minibatch step as eager calls, or as graph replays where the rollout's tensors stay
@@ -198,19 +237,22 @@ class DevicePPO(PPO):
         batch_size = self._data["actions"].shape[0]
         step = self._step_fn(batch_size)
         sums = torch.zeros(3, device=self.device)
+        out: dict[str, torch.Tensor] = {}
         perm = torch.randperm(batch_size, device=self.device)  # one permutation for all epochs, as rsl-rl
         for _ in range(self.num_learning_epochs):
             for i in range(self.num_mini_batches):
                 idx = perm[i * batch_size // self.num_mini_batches:(i + 1) * batch_size // self.num_mini_batches]
-                sums += step(idx)["losses"]
+                out = step(idx)
+                sums += out["losses"]
         self._data = {}
 
         obs = self.storage.observations.flatten(0, 1)
         self.actor.update_normalization(obs)
         self.critic.update_normalization(obs)
         updates = self.num_learning_epochs * self.num_mini_batches
-        value, surrogate, entropy, lr, std = torch.cat(
-            [sums / updates, self._lr.view(1), self.actor.output_std.detach().mean().view(1).float()]).tolist()
+        # the last minibatch's policy std, as rsl-rl reports it (read from that step's outputs: after a
+        # graph replay the actor's distribution attribute is whichever capture set it last)
+        value, surrogate, entropy, lr, std = torch.cat([sums / updates, self._lr.view(1), out["mean_std"].view(1)]).tolist()
         self.learning_rate = lr
         self.storage.clear()
         return ({"value": value, "surrogate": surrogate, "entropy": entropy},
@@ -221,6 +263,12 @@ class DevicePPO(PPO):
         """Whether minibatches replay a captured CUDA graph."""
         return self._graph is not None and self._graph.graph is not None
 
+    @property
+    def act_graph_active(self) -> bool:
+        """Whether the rollout's policy steps replay a captured CUDA graph."""
+        return self._act_graph is not None and self._act_graph.graph is not None
+
     def release_cuda_graphs(self) -> None:
-        """Drop the captured graph (rsl-rl's runner calls this when a distributed run ends)."""
+        """Drop the captured graphs (rsl-rl's runner calls this when a distributed run ends)."""
         self._graph = None
+        self._act_graph = None

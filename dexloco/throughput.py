@@ -157,6 +157,7 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         "env_step_cuda_graph": graphed,
         "ppo_update": ppo_update_mode(train_cfg["algorithm"]),
         "ppo_update_cuda_graph": bool(getattr(runner.alg, "graph_active", False)),
+        "policy_step_cuda_graph": bool(getattr(runner.alg, "act_graph_active", False)),
         "torch_threads": torch.get_num_threads(),
         "versions": versions(),
     }

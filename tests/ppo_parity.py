@@ -79,6 +79,27 @@ def largest_gap(a: dict, b: dict) -> dict[str, float]:
     return {"params": param_gap, "moments": moment_gap, "losses_rel": loss_gap, "lr_rel": lr_gap}
 
 
+def act_gap() -> dict[str, float]:
+    """On CUDA: the graphed policy step against rsl-rl's on the same observations (values, means,
+    and the log-probability of the graph's own sampled actions)."""
+    ref, graphed = make_ppo("rsl_rl", "cuda"), make_ppo("cuda_graph", "cuda")
+    gen = torch.Generator().manual_seed(5)
+    gaps = {"values": 0.0, "mean": 0.0, "log_prob": 0.0}
+    with torch.inference_mode():
+        for _ in range(6):  # three warm-up calls, the capture, then replays
+            obs = TensorDict({"policy": torch.randn(NUM_ENVS, 10, generator=gen),
+                              "critic": torch.randn(NUM_ENVS, 13, generator=gen)}, batch_size=[NUM_ENVS]).to("cuda")
+            actions = graphed.act(obs)
+            ref.act(obs)
+            a, b = graphed.transition, ref.transition
+            log_prob = ref.actor.get_output_log_prob(actions)
+            for key, x, y in (("values", a.values, b.values), ("mean", a.distribution_params[0], b.distribution_params[0]),
+                              ("log_prob", a.actions_log_prob, log_prob)):
+                gaps[key] = max(gaps[key], (x - y).abs().max().item())
+    gaps["replayed"] = float(graphed.act_graph_active)
+    return gaps
+
+
 def cuda_report() -> dict:
     """On CUDA: rsl-rl's update against ours op by op and replayed as a graph, with the graph's
     state, and whether the eager update read anything back to the host (torch's sync debug mode)."""
@@ -101,6 +122,8 @@ def cuda_report() -> dict:
     graphed = updated(graph_alg)
     return {"eager_vs_rsl_rl": largest_gap(ref, eager), "graph_vs_rsl_rl": largest_gap(ref, graphed),
             "graph_active": graph_alg.graph_active, "graph_failed": graph_alg._graph_failed,
+            "act_graph_active": graph_alg.act_graph_active, "act_failed": graph_alg._act_failed,
+            "act_gap": act_gap(),
             "eager_minibatch_reads_host": minibatch_reads_host,
             "learning_rates": [s["Optimizer/learning_rate"] for _, s in ref["history"]]}
 

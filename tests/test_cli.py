@@ -377,6 +377,7 @@ def test_throughput_benchmark_runs_on_cpu(tmp_path):
     assert abs(sum(split.values()) - 1.0) < 1e-3
     # the default update on a CPU: ours, op by op (a CUDA graph needs CUDA), and the table says so
     assert rows[0]["ppo_update"] == "cuda_graph" and rows[0]["ppo_update_cuda_graph"] is False
+    assert rows[0]["policy_step_cuda_graph"] is False
     table = out.with_suffix(".md").read_text()
     assert "| device |" in table and "cuda_graph (ran op by op)" in table
 

@@ -81,6 +81,8 @@ def test_cuda_graph_update_matches_rsl_rl() -> None:
     report = cuda_report()
     assert report["graph_active"] and report["graph_failed"] is None, report
     assert not report["eager_minibatch_reads_host"], report
+    assert report["act_graph_active"] and report["act_failed"] is None, report
+    assert report["act_gap"]["replayed"] and max(report["act_gap"][k] for k in ("values", "mean", "log_prob")) < 1e-4
     for gaps in (report["eager_vs_rsl_rl"], report["graph_vs_rsl_rl"]):
         assert gaps["params"] < 1e-4 and gaps["lr_rel"] < 1e-5, report
 
