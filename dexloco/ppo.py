@@ -154,7 +154,10 @@ class DevicePPO(PPO):
     def _minibatch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
         """One PPO step on the samples ``idx`` of the rollout; no host reads, so it can be captured."""
         data = self._data
-        obs: TensorDict = data["observations"][idx]
+        flat_obs: TensorDict = data["observations"]
+        # group by group, so that the gather is plain tensor indexing
+        obs = TensorDict({key: value[idx] for key, value in flat_obs.items()}, batch_size=[idx.shape[0]],
+                         device=flat_obs.device)
         advantages = data["advantages"][idx]
         if self.normalize_advantage_per_mini_batch and advantages.numel() > 1:
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
