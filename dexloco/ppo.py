@@ -108,8 +108,8 @@ class DevicePPO(PPO):
                 "mean": mean, "std": std}
 
     def act(self, obs: TensorDict) -> torch.Tensor:
-        """rsl-rl's ``act``; on CUDA its forward passes replay as one graph (launched 24 times an
-        iteration, some 60 small kernels each, they were a host-bound part of the rollout)."""
+        """rsl-rl's ``act``; on CUDA its forward passes replay as one graph: 24 times an iteration
+        they launched the two networks' small kernels one by one, host time in the rollout."""
         if not self.use_cuda_graph or self._act_failed is not None:
             return super().act(obs)
         if self._act_graph is None:
