@@ -209,8 +209,9 @@ class TrainCfg:
     # rejects them, since a replay overwrites the previous call's outputs.
     torch_compile_mode: Literal["default", "max-autotune-no-cudagraphs"] | None = None
     # the PPO update (dexloco/ppo.py): rsl-rl's own; the same mathematics without host reads,
-    # op by op ("eager"); or that, each minibatch replayed as a CUDA graph (op by op on the CPU)
-    ppo_update: Literal["rsl_rl", "eager", "cuda_graph"] = "cuda_graph"
+    # op by op ("eager"); or that with each minibatch and the rollout's policy step replayed as
+    # CUDA graphs (op by op on a CPU). rsl-rl's stays the default until ours is timed on a GPU.
+    ppo_update: Literal["rsl_rl", "eager", "cuda_graph"] = "rsl_rl"
     algorithm: PPOCfg = field(default_factory=PPOCfg)
     actor: NetworkCfg = field(default_factory=NetworkCfg)
     critic: NetworkCfg = field(default_factory=NetworkCfg)

@@ -364,18 +364,19 @@ def test_throughput_benchmark_runs_on_cpu(tmp_path):
     out = tmp_path / "throughput.json"
     res = subprocess.run([sys.executable, "-m", "dexloco.throughput", "--num-envs", "4", "--sim-steps", "2",
                           "--env-steps", "2", "--train-iterations", "1", "--device", "cpu", "--out", str(out),
-                          "train.num_steps_per_env=4"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+                          "train.num_steps_per_env=4", "train.ppo_update=cuda_graph"], capture_output=True, text=True,
+                         timeout=600, cwd=ROOT)
     assert res.returncode == 0, res.stderr[-2000:]
     rows = json.loads(out.read_text())
     assert len(rows) == 1 and rows[0]["num_envs"] == 4 and rows[0]["backend"] == "mujoco"
     for key in ("device", "sim_steps_per_s", "env_steps_per_s", "train_steps_per_s", "gpu_mem_gb", "versions"):
         assert key in rows[0]
-    assert rows[0]["train_overrides"] == {"num_steps_per_env": "4"}
+    assert rows[0]["train_overrides"] == {"num_steps_per_env": "4", "ppo_update": "cuda_graph"}
     split = rows[0]["train_loop_split"]
     assert set(split) == {"env_step", "ppo_update", "other"}
     assert split["env_step"] > 0 and split["ppo_update"] > 0 and split["other"] >= -1e-3
     assert abs(sum(split.values()) - 1.0) < 1e-3
-    # the default update on a CPU: ours, op by op (a CUDA graph needs CUDA), and the table says so
+    # the graphed update asked for on a CPU runs op by op (a CUDA graph needs CUDA); the table says so
     assert rows[0]["ppo_update"] == "cuda_graph" and rows[0]["ppo_update_cuda_graph"] is False
     assert rows[0]["policy_step_cuda_graph"] is False
     table = out.with_suffix(".md").read_text()
