@@ -23,23 +23,34 @@ which our tasks do not use; ``train.ppo_update=rsl_rl`` selects rsl-rl's own upd
 from __future__ import annotations
 
 import sys
-from typing import Literal
 
 import torch
 from rsl_rl.algorithms import PPO
 from rsl_rl.utils import CudaGraphCallable
 from tensordict import TensorDict
 
-UpdateMode = Literal["rsl_rl", "eager", "cuda_graph"]
-UPDATE_MODES: tuple[str, ...] = ("rsl_rl", "eager", "cuda_graph")
+
+def _replay(graph: CudaGraphCallable, arg, what: str) -> tuple[dict[str, torch.Tensor] | None, str | None]:
+    """``graph(arg)``, or where its capture fails (an op that cannot be captured) ``None`` and the
+    reason, said once on stderr; a failure in a warm-up call or a replay is the caller's own error."""
+    capturing = graph.graph is None and graph.num_calls >= graph.num_warmup
+    try:
+        return graph(arg), None
+    except RuntimeError as err:
+        if not capturing:
+            raise
+        reason = f"{type(err).__name__}: {err}".splitlines()[0]
+        print(f"[dexloco] {what} could not be captured as a CUDA graph ({reason}); running it op by op",
+              file=sys.stderr, flush=True)
+        return None, reason
 
 
 class DevicePPO(PPO):
     """PPO whose update reads nothing back to the host until its end.
 
     Args:
-        cuda_graph: replay each minibatch as a CUDA graph (on CUDA, single process); otherwise, and
-            on the CPU or with several GPUs, run the same minibatch function op by op.
+        cuda_graph: replay each minibatch and the rollout's policy step as CUDA graphs (on CUDA,
+            single process); otherwise, and on a CPU or with several GPUs, run them op by op.
         *args, **kwargs: rsl-rl's :class:`~rsl_rl.algorithms.PPO` arguments.
     """
 
@@ -114,16 +125,8 @@ class DevicePPO(PPO):
             return super().act(obs)
         if self._act_graph is None:
             self._act_graph = CudaGraphCallable(self._policy_step, self.device)
-        graph = self._act_graph
-        capturing = graph.graph is None and graph.num_calls >= graph.num_warmup
-        try:
-            out = graph(obs)
-        except RuntimeError as err:
-            if not capturing:
-                raise
-            self._act_failed = f"{type(err).__name__}: {err}".splitlines()[0]
-            print(f"[dexloco] the policy step could not be captured as a CUDA graph ({self._act_failed}); "
-                  "running it op by op", file=sys.stderr, flush=True)
+        out, self._act_failed = _replay(self._act_graph, obs, "the policy step")
+        if out is None:
             self._act_graph = None
             return super().act(obs)
         t = self.transition
@@ -220,18 +223,12 @@ class DevicePPO(PPO):
         graph = self._graph
 
         def replay(idx: torch.Tensor) -> dict[str, torch.Tensor]:
-            capturing = graph.graph is None and graph.num_calls >= graph.num_warmup
-            try:
-                return graph(idx)
-            except RuntimeError as err:
-                if not capturing:
-                    raise  # a failure in an eager warm-up call or a replay is the update's own error
-                self._graph_failed = f"{type(err).__name__}: {err}".splitlines()[0]
-                print(f"[dexloco] the PPO minibatch could not be captured as a CUDA graph ({self._graph_failed}); "
-                      "updating op by op", file=sys.stderr, flush=True)
+            out, self._graph_failed = _replay(graph, idx, "the PPO minibatch")
+            if out is None:
                 self._graph = None
-                self.optimizer.zero_grad(set_to_none=True)
+                self.optimizer.zero_grad(set_to_none=True)  # the failed capture left its gradients
                 return self._minibatch(idx)
+            return out
         return replay
 
     def update(self) -> tuple[dict[str, float], dict[str, float]]:

@@ -107,3 +107,23 @@ def test_two_ranks_stay_in_step_and_match_rsl_rl(tmp_path) -> None:
     for name, value in ours0["params"].items():
         assert torch.equal(value, ours1["params"][name]), name
         assert torch.allclose(value, theirs0["params"][name], atol=1e-5), name
+
+
+class _FailingGraph:
+    """Stands in for rsl-rl's CudaGraphCallable: ``num_calls`` eager calls made, each call raising."""
+
+    def __init__(self, num_calls: int) -> None:
+        self.graph, self.num_calls, self.num_warmup = None, num_calls, 3
+
+    def __call__(self, arg):
+        raise RuntimeError("operation not permitted when stream is capturing\nmore")
+
+
+def test_a_failed_capture_falls_back_and_other_failures_raise(capsys) -> None:
+    from dexloco.ppo import _replay
+
+    out, reason = _replay(_FailingGraph(num_calls=3), None, "the PPO minibatch")
+    assert out is None and reason == "RuntimeError: operation not permitted when stream is capturing"
+    assert "the PPO minibatch could not be captured as a CUDA graph" in capsys.readouterr().err
+    with pytest.raises(RuntimeError):  # an eager warm-up call's error is the update's own
+        _replay(_FailingGraph(num_calls=1), None, "the PPO minibatch")
