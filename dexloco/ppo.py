@@ -215,7 +215,7 @@ class DevicePPO(PPO):
         if not self.use_cuda_graph or self._graph_failed is not None or batch_size % self.num_mini_batches:
             return self._minibatch
         inputs = tuple(t.data_ptr() for t in self._data["observations"].values()) + tuple(
-            t.data_ptr() for k, t in self._data.items() if isinstance(t, torch.Tensor)) + tuple(
+            t.data_ptr() for t in self._data.values() if isinstance(t, torch.Tensor)) + tuple(
             t.data_ptr() for t in self._data["old_params"])
         if self._graph is None or inputs != self._graph_inputs:
             self._graph = CudaGraphCallable(self._minibatch, self.device)
@@ -244,9 +244,9 @@ class DevicePPO(PPO):
                 idx = perm[i * batch_size // self.num_mini_batches:(i + 1) * batch_size // self.num_mini_batches]
                 out = step(idx)
                 sums += out["losses"]
+        obs = self._data["observations"]  # the rollout's observations, flattened once per update
         self._data = {}
 
-        obs = self.storage.observations.flatten(0, 1)
         self.actor.update_normalization(obs)
         self.critic.update_normalization(obs)
         updates = self.num_learning_epochs * self.num_mini_batches
