@@ -26,23 +26,47 @@ import sys
 
 import torch
 from rsl_rl.algorithms import PPO
+from rsl_rl.modules import GaussianDistribution
 from rsl_rl.utils import CudaGraphCallable
 from tensordict import TensorDict
 
 
-def _replay(graph: CudaGraphCallable, arg, what: str) -> tuple[dict[str, torch.Tensor] | None, str | None]:
+def _first_line(err: BaseException) -> str:
+    return f"{type(err).__name__}: {err}".splitlines()[0]
+
+
+def _replay(graph: CudaGraphCallable, arg, what: str, device: str | torch.device = "cpu"
+            ) -> tuple[dict[str, torch.Tensor] | None, str | None]:
     """``graph(arg)``, or where its capture fails (an op that cannot be captured) ``None`` and the
     reason, said once on stderr; a failure in a warm-up call or a replay is the caller's own error."""
     capturing = graph.graph is None and graph.num_calls >= graph.num_warmup
+    stream = torch.cuda.current_stream(device) if torch.device(device).type == "cuda" else None
     try:
         return graph(arg), None
     except RuntimeError as err:
         if not capturing:
             raise
-        reason = f"{type(err).__name__}: {err}".splitlines()[0]
+        # the op that broke the capture raised first; ending the capture then raised this one
+        reason = _first_line(err) + (f" (first: {_first_line(err.__context__)})" if err.__context__ else "")
+        if stream is not None:
+            _recover_from_failed_capture(stream)
         print(f"[dexloco] {what} could not be captured as a CUDA graph ({reason}); running it op by op",
               file=sys.stderr, flush=True)
         return None, reason
+
+
+def _recover_from_failed_capture(stream: torch.cuda.Stream) -> None:
+    """Undo what a capture that raised leaves behind. ``torch.cuda.graph`` restores the caller's
+    stream only when the capture ends cleanly, so the op-by-op fallback would run on the capture
+    stream, unordered with the env's work; and torch (2.11 at least) marks its CUDA generator as
+    capturing when a capture begins and unmarks it only when one ends cleanly, so every later random
+    op would fail ("Offset increment outside graph capture"). One clean capture unmarks it."""
+    torch.cuda.set_stream(stream)
+    torch.cuda.synchronize(stream.device)
+    scratch = torch.zeros(1, device=stream.device)
+    with torch.cuda.graph(torch.cuda.CUDAGraph()):
+        scratch.add_(1.0)
+    torch.cuda.synchronize(stream.device)
 
 
 class DevicePPO(PPO):
@@ -68,6 +92,9 @@ class DevicePPO(PPO):
         # NCCL's all-reduce inside a captured graph is left out: with several GPUs the update runs
         # op by op, still without host reads (the KL is all-reduced on the device)
         self.use_cuda_graph = cuda_graph and on_cuda and not self.is_multi_gpu
+        # the graphed policy step draws Gaussian actions itself (_policy_step); other distributions
+        # sample as rsl-rl does, op by op
+        self.graph_policy_step = self.use_cuda_graph and isinstance(self.actor.distribution, GaussianDistribution)
         self._lr = torch.tensor(float(self.learning_rate), device=self.device)
         self._graph: CudaGraphCallable | None = None
         self._graph_inputs: tuple[int, ...] = ()
@@ -111,21 +138,29 @@ class DevicePPO(PPO):
 
     # -- the rollout's policy step ---------------------------------------------------------------
 
+    def _set_actor_distribution(self, obs: TensorDict) -> None:
+        """Set the actor's output distribution for ``obs`` as its stochastic forward pass does, without
+        the sample that pass then draws: ``torch.normal`` checks its std on the host (it reads
+        ``std.min() >= 0`` back), which no CUDA graph can hold."""
+        self.actor.distribution.update(self.actor.mlp(self.actor.get_latent(obs)))
+
     @torch.no_grad()
     def _policy_step(self, obs: TensorDict) -> dict[str, torch.Tensor]:
-        actions = self.actor(obs, stochastic_output=True)
+        self._set_actor_distribution(obs)
         mean, std = self.actor.output_distribution_params
+        # what Normal.sample computes (standard normal draws, times std, plus mean): the same numbers
+        actions = mean + std * torch.randn_like(mean)
         return {"actions": actions, "values": self.critic(obs), "log_prob": self.actor.get_output_log_prob(actions),
                 "mean": mean, "std": std}
 
     def act(self, obs: TensorDict) -> torch.Tensor:
         """rsl-rl's ``act``; on CUDA its forward passes replay as one graph: 24 times an iteration
         they launched the two networks' small kernels one by one, host time in the rollout."""
-        if not self.use_cuda_graph or self._act_failed is not None:
+        if not self.graph_policy_step or self._act_failed is not None:
             return super().act(obs)
         if self._act_graph is None:
             self._act_graph = CudaGraphCallable(self._policy_step, self.device)
-        out, self._act_failed = _replay(self._act_graph, obs, "the policy step")
+        out, self._act_failed = _replay(self._act_graph, obs, "the policy step", self.device)
         if out is None:
             self._act_graph = None
             return super().act(obs)
@@ -167,7 +202,7 @@ class DevicePPO(PPO):
         old_params = tuple(p[idx] for p in data["old_params"])
         with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision,
                                 dtype=torch.bfloat16, cache_enabled=False):
-            self.actor(obs, stochastic_output=True)
+            self._set_actor_distribution(obs)
             log_prob = self.actor.get_output_log_prob(data["actions"][idx])
             values = self.critic(obs)
             new_params = self.actor.output_distribution_params
@@ -223,7 +258,7 @@ class DevicePPO(PPO):
         graph = self._graph
 
         def replay(idx: torch.Tensor) -> dict[str, torch.Tensor]:
-            out, self._graph_failed = _replay(graph, idx, "the PPO minibatch")
+            out, self._graph_failed = _replay(graph, idx, "the PPO minibatch", self.device)
             if out is None:
                 self._graph = None
                 self.optimizer.zero_grad(set_to_none=True)  # the failed capture left its gradients

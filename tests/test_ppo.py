@@ -5,6 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 from rsl_rl.algorithms import PPO
+from tensordict import TensorDict
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from cfg.base import TrainCfg
 from dexloco.config import ConfigError, apply_overrides
@@ -119,6 +121,16 @@ class _FailingGraph:
         raise RuntimeError("operation not permitted when stream is capturing\nmore")
 
 
+class _FailingCapture(_FailingGraph):
+    """As torch's capture fails: the op's error, then ending the capture raises another."""
+
+    def __call__(self, arg):
+        try:
+            super().__call__(arg)
+        except RuntimeError:
+            raise RuntimeError("operation failed due to a previous error during capture")
+
+
 def test_a_failed_capture_falls_back_and_other_failures_raise(capsys) -> None:
     from dexloco.ppo import _replay
 
@@ -127,3 +139,56 @@ def test_a_failed_capture_falls_back_and_other_failures_raise(capsys) -> None:
     assert "the PPO minibatch could not be captured as a CUDA graph" in capsys.readouterr().err
     with pytest.raises(RuntimeError):  # an eager warm-up call's error is the update's own
         _replay(_FailingGraph(num_calls=1), None, "the PPO minibatch")
+    _, reason = _replay(_FailingCapture(num_calls=3), None, "the policy step")
+    assert reason == ("RuntimeError: operation failed due to a previous error during capture "
+                      "(first: RuntimeError: operation not permitted when stream is capturing)")
+
+
+class _HostReads(TorchDispatchMode):
+    """Records the ops that read a value back to the host, which no CUDA graph can hold: ``.item()``
+    and ops whose kernels do it themselves (``torch.normal`` checks a tensor std, ``nonzero``...)."""
+
+    READS = {torch.ops.aten._local_scalar_dense.default, torch.ops.aten.nonzero.default,
+             torch.ops.aten.normal.Tensor_Tensor, torch.ops.aten.normal.float_Tensor,
+             torch.ops.aten.masked_select.default, torch.ops.aten.unique_consecutive.default,
+             torch.ops.aten._unique2.default}
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: list[str] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func in self.READS:
+            self.seen.append(str(func))
+        return func(*args, **(kwargs or {}))
+
+
+def test_the_graphed_steps_read_nothing_back_to_the_host(monkeypatch) -> None:
+    alg = make_ppo("eager", learning_rate=3e-3, desired_kl=0.002)
+    rollout(alg, seed=7)
+    # Adam's step is left out: on CUDA it runs capturable and reads nothing, on a CPU it reads its
+    # step counts
+    monkeypatch.setattr(alg.optimizer, "step", lambda: None)
+    alg._data = alg._flat_storage()
+    obs = alg._data["observations"][:16]
+    with _HostReads() as reads:
+        alg._minibatch(torch.arange(16))
+        alg._policy_step(obs)
+    assert reads.seen == []
+    with _HostReads() as reads:  # the check sees what rsl-rl's own forward pass does
+        alg.actor(obs, stochastic_output=True)
+    assert reads.seen == ["aten.normal.Tensor_Tensor"]
+
+
+def test_the_graphed_policy_step_draws_rsl_rl_s_actions() -> None:
+    ours, theirs = make_ppo("eager"), make_ppo("rsl_rl")
+    obs = TensorDict({"policy": torch.randn(64, 10), "critic": torch.randn(64, 13)}, batch_size=[64])
+    torch.manual_seed(3)
+    with torch.inference_mode():
+        theirs.act(obs)
+    torch.manual_seed(3)
+    out = ours._policy_step(obs)
+    t = theirs.transition
+    for key, expected in (("actions", t.actions), ("values", t.values), ("log_prob", t.actions_log_prob),
+                          ("mean", t.distribution_params[0]), ("std", t.distribution_params[1])):
+        assert torch.equal(out[key], expected), key
