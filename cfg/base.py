@@ -210,8 +210,9 @@ class TrainCfg:
     torch_compile_mode: Literal["default", "max-autotune-no-cudagraphs"] | None = None
     # the PPO update (dexloco/ppo.py): rsl-rl's own; the same mathematics without host reads,
     # op by op ("eager"); or that with each minibatch and the rollout's policy step replayed as
-    # CUDA graphs (op by op on a CPU). rsl-rl's stays the default until ours is timed on a GPU.
-    ppo_update: Literal["rsl_rl", "eager", "cuda_graph"] = "rsl_rl"
+    # CUDA graphs (op by op on a CPU, where it costs what rsl-rl's does). The graphed one is the
+    # default: on an H200 it ran the training loop at 1.45x rsl-rl's (docs/performance.md).
+    ppo_update: Literal["rsl_rl", "eager", "cuda_graph"] = "cuda_graph"
     algorithm: PPOCfg = field(default_factory=PPOCfg)
     actor: NetworkCfg = field(default_factory=NetworkCfg)
     critic: NetworkCfg = field(default_factory=NetworkCfg)

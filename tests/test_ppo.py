@@ -70,8 +70,7 @@ def test_unsupported_settings_are_refused() -> None:
 
 
 def test_train_config_selects_the_update() -> None:
-    assert TrainCfg().to_rsl_rl()["algorithm"]["class_name"] == "PPO"  # until ours is timed on a GPU
-    graphed = apply_overrides(TrainCfg(), {"ppo_update": "cuda_graph"}).to_rsl_rl()["algorithm"]
+    graphed = TrainCfg().to_rsl_rl()["algorithm"]
     assert graphed["class_name"] == "dexloco.ppo:DevicePPO" and graphed["cuda_graph"] is True
     eager = apply_overrides(TrainCfg(), {"ppo_update": "eager"}).to_rsl_rl()["algorithm"]
     assert eager["class_name"] == "dexloco.ppo:DevicePPO" and eager["cuda_graph"] is False
