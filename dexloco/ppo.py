@@ -40,7 +40,7 @@ def _replay(graph: CudaGraphCallable, arg, what: str, device: str | torch.device
     """``graph(arg)``, or where its capture fails (an op that cannot be captured) ``None`` and the
     reason, said once on stderr; a failure in a warm-up call or a replay is the caller's own error."""
     capturing = graph.graph is None and graph.num_calls >= graph.num_warmup
-    stream = torch.cuda.current_stream(device) if torch.device(device).type == "cuda" else None
+    stream = torch.cuda.current_stream(device) if capturing and torch.device(device).type == "cuda" else None
     try:
         return graph(arg), None
     except RuntimeError as err:
