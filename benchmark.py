@@ -180,9 +180,24 @@ def _overrides(r: dict) -> str:
     return " ".join(f"{k}={v}" for k, v in (r.get("env_overrides") or {}).items())
 
 
+def _tag(r: dict) -> str:
+    """What tells one of our results from another of its approach: the checkpoint's file name and
+    the overrides it was evaluated with (empty for neither)."""
+    checkpoint = Path(r["checkpoint"]).name if r.get("checkpoint") else ""
+    return ", ".join(filter(None, (checkpoint, _overrides(r))))
+
+
 def _approach(r: dict) -> str:
-    """The approach's name, with the overrides it was evaluated with, if any."""
-    return APPROACHES.get(r["task"], r["task"]) + _overrides_note(r)
+    """The approach's name, with its checkpoint and overrides, if any, so that the rows of several
+    checkpoints of one approach stay apart."""
+    tag = _tag(r)
+    return APPROACHES.get(r["task"], r["task"]) + (f" ({tag})" if tag else "")
+
+
+def _ours(r: dict) -> str:
+    """The label of one of our results beside the paper's row."""
+    tag = _tag(r)
+    return f"{APPROACHES.get(r['task'], r['task'])} (ours{', ' + tag if tag else ''})"
 
 
 def _overrides_note(r: dict) -> str:
@@ -223,7 +238,7 @@ def markdown(results: list[dict]) -> str:
             success.append(row(label, (_fmt(paper["success"].get(k), unit=" %") for k in levels)))
             collisions.append(row(label, (_fmt(coll.get(k)) for k in levels)))
             steps.append(row(label, (mega(paper["convergence_steps"]), "–")))
-        label = f"**{name} (ours, {', '.join(filter(None, (Path(r['checkpoint']).name, _overrides(r))))})**"
+        label = f"**{_ours(r)}**"
         success.append(row(label, ours(r["levels"], "success_rate", 100, " %")))
         collisions.append(row(label, ours(r["levels"], "mean_collisions")))
         steps.append(row(label, (mega(r.get("convergence_steps")), mega(r.get("trained_env_steps")))))
@@ -280,24 +295,32 @@ def failure_table(results: list[dict]) -> str:
             "| --- | --- | --- | --- | --- | --- |\n" + "\n".join(rows) + "\n")
 
 
+def chart_series(results: list[dict]) -> tuple[list[str], list[tuple[str, list[float]]]]:
+    """The bar chart's levels and its (label, success % per level) series, in the tables' order:
+    the paper's bars once per task, before the first of ours."""
+    levels = list(dict.fromkeys(k for r in results for k in r["levels"]))
+    series, shown = [], set()
+    for r in results:
+        if r["task"] in PAPER and r["task"] not in shown:
+            shown.add(r["task"])
+            name = APPROACHES.get(r["task"], r["task"])
+            series.append((f"{name} (paper)", [PAPER[r["task"]]["success"].get(k, 0) for k in levels]))
+        series.append((_ours(r), [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]))
+    return levels, series
+
+
 def bar_chart(results: list[dict], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    levels = list(dict.fromkeys(k for r in results for k in r["levels"]))
-    series, shown = [], set()
-    for r in results:
-        name = APPROACHES.get(r["task"], r["task"])
-        series.append((f"{_approach(r)} (ours)", [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]))
-        if r["task"] in PAPER and r["task"] not in shown:
-            shown.add(r["task"])
-            series.append((f"{name} (paper)", [PAPER[r["task"]]["success"].get(k, 0) for k in levels]))
+    levels, series = chart_series(results)
     fig, ax = plt.subplots(figsize=(2 + 2 * len(levels), 4))
     width = 0.8 / len(series)
     for k, (name, values) in enumerate(series):
-        ax.bar(np.arange(len(levels)) + k * width, values, width, label=name, hatch="//" if "paper" in name else None)
+        hatch = "//" if name.endswith("(paper)") else None
+        ax.bar(np.arange(len(levels)) + k * width, values, width, label=name, hatch=hatch)
     ax.set_xticks(np.arange(len(levels)) + 0.4 - width / 2, levels)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 100)

@@ -210,6 +210,30 @@ def test_benchmark_failures_split_into_falls_and_time_outs():
     assert benchmark.failure_table([{"task": "confined_hier", "levels": {"hard": {"success_rate": 0.5}}}]) == ""
 
 
+def test_benchmark_rows_of_several_checkpoints_stay_apart():
+    """Checkpoints of one run benchmarked together: every table row and bar names its checkpoint,
+    and the chart, like the tables, puts the paper's bars once, before the first of ours."""
+    import benchmark
+
+    level = {"trials": 10, "success_rate": 0.5, "mean_collisions": 3.0, "fall_rate": 0.1, "timeout_rate": 0.4,
+             "mean_progress_timed_out_m": 1.0, "mean_collision_onsets": 1.0,
+             "mean_collisions_by_group": dict.fromkeys(benchmark.COLLISION_GROUPS, 0.75)}
+    results = [{"task": "confined_hier", "checkpoint": f"/runs/x/model_{i}.pt", "levels": {"easy": dict(level)}}
+               for i in (150, 300)]
+    results[1]["levels"]["easy"]["success_rate"] = 0.8
+    tables = (benchmark.markdown(results), benchmark.collision_breakdown(results), benchmark.failure_table(results))
+    for md in tables:
+        assert "model_150.pt" in md and "model_300.pt" in md, md
+    assert "| hierarchical dexterity (model_300.pt) | easy | 20.0 % |" in benchmark.failure_table(results)
+    levels, series = benchmark.chart_series(results)
+    assert levels == ["easy"]
+    assert [label for label, _ in series] == ["hierarchical dexterity (paper)",
+                                              "hierarchical dexterity (ours, model_150.pt)",
+                                              "hierarchical dexterity (ours, model_300.pt)"]
+    assert series[0][1] == [benchmark.PAPER["confined_hier"]["success"]["easy"]]
+    assert [values for _, values in series[1:]] == [[50.0], [80.0]]
+
+
 def test_benchmark_standard_errors_resample_whole_terrains():
     """Trials of one terrain are correlated: the spread is that of 10 terrains, not 100 trials."""
     import benchmark
