@@ -180,23 +180,38 @@ def _overrides(r: dict) -> str:
     return " ".join(f"{k}={v}" for k, v in (r.get("env_overrides") or {}).items())
 
 
-def _tag(r: dict) -> str:
-    """What tells one of our results from another of its approach: the checkpoint's file name and
-    the overrides it was evaluated with (empty for neither)."""
-    checkpoint = Path(r["checkpoint"]).name if r.get("checkpoint") else ""
-    return ", ".join(filter(None, (checkpoint, _overrides(r))))
+def checkpoint_names(results: list[dict]) -> list[str]:
+    """Each result's checkpoint as the tables name it: the file name, with as many of its folders
+    as tell it from another checkpoint of the same file name (``model_799.pt`` of two runs)."""
+    paths = [Path(r["checkpoint"]).parts if r.get("checkpoint") else () for r in results]
+    depth = [1] * len(paths)
+    while True:
+        names = ["/".join(p[-d:]) for p, d in zip(paths, depth)]
+        clash = [k for k, n in enumerate(names)
+                 if n and depth[k] < len(paths[k])
+                 and any(m == n and paths[j] != paths[k] for j, m in enumerate(names) if j != k)]
+        if not clash:
+            return names
+        for k in clash:
+            depth[k] += 1
 
 
-def _approach(r: dict) -> str:
+def _tag(r: dict, name: str) -> str:
+    """What tells one of our results from another of its approach: the checkpoint's name
+    (checkpoint_names) and the overrides it was evaluated with (empty for neither)."""
+    return ", ".join(filter(None, (name, _overrides(r))))
+
+
+def _approach(r: dict, name: str) -> str:
     """The approach's name, with its checkpoint and overrides, if any, so that the rows of several
     checkpoints of one approach stay apart."""
-    tag = _tag(r)
+    tag = _tag(r, name)
     return APPROACHES.get(r["task"], r["task"]) + (f" ({tag})" if tag else "")
 
 
-def _ours(r: dict) -> str:
+def _ours(r: dict, name: str) -> str:
     """The label of one of our results beside the paper's row."""
-    tag = _tag(r)
+    tag = _tag(r, name)
     return f"{APPROACHES.get(r['task'], r['task'])} (ours{', ' + tag if tag else ''})"
 
 
@@ -228,7 +243,7 @@ def markdown(results: list[dict]) -> str:
         return (_fmt(by_level.get(k, {}).get(key), scale, unit, by_level.get(k, {}).get(f"{key}_se")) for k in levels)
 
     shown: set[str] = set()  # the paper's row once per task, before the first of ours
-    for r in results:
+    for r, checkpoint in zip(results, checkpoint_names(results)):
         name = APPROACHES.get(r["task"], r["task"])
         paper = PAPER.get(r["task"]) if r["task"] not in shown else None
         shown.add(r["task"])
@@ -238,7 +253,7 @@ def markdown(results: list[dict]) -> str:
             success.append(row(label, (_fmt(paper["success"].get(k), unit=" %") for k in levels)))
             collisions.append(row(label, (_fmt(coll.get(k)) for k in levels)))
             steps.append(row(label, (mega(paper["convergence_steps"]), "–")))
-        label = f"**{_ours(r)}**"
+        label = f"**{_ours(r, checkpoint)}**"
         success.append(row(label, ours(r["levels"], "success_rate", 100, " %")))
         collisions.append(row(label, ours(r["levels"], "mean_collisions")))
         steps.append(row(label, (mega(r.get("convergence_steps")), mega(r.get("trained_env_steps")))))
@@ -255,18 +270,18 @@ def evaluated_on(results: list[dict]) -> str:
     """Where each result was evaluated: the machine, the physics backend and the package versions
     (results written before these were recorded show the machine only)."""
     lines = []
-    for r in results:
+    for r, name in zip(results, checkpoint_names(results)):
         where = r.get("device", "?") + (f", {r['backend']} backend" if r.get("backend") else "")
         pkgs = ", ".join(f"{k} {v}" for k, v in r.get("versions", {}).items())
-        lines.append(f"- {Path(r['checkpoint']).name}: {where}" + (f" ({pkgs})" if pkgs else ""))
+        lines.append(f"- {name}: {where}" + (f" ({pkgs})" if pkgs else ""))
     return "\nEvaluated on\n\n" + "\n".join(lines) + "\n"
 
 
 def collision_breakdown(results: list[dict]) -> str:
     """Our collision count by body group, and the contacts begun; empty for results that predate them."""
     rows = []
-    for r in results:
-        name = _approach(r)
+    for r, checkpoint in zip(results, checkpoint_names(results)):
+        name = _approach(r, checkpoint)
         for level, lv in r["levels"].items():
             groups, onsets = lv.get("mean_collisions_by_group"), lv.get("mean_collision_onsets")
             if groups is not None:
@@ -283,10 +298,11 @@ def collision_breakdown(results: list[dict]) -> str:
 
 def failure_table(results: list[dict]) -> str:
     """How the failed trials ended (fell or timed out) per level; empty for results that predate it."""
-    rows = [f"| {_approach(r)} | {level} | {_fmt(1 - lv['success_rate'], 100, ' %')} "
+    rows = [f"| {_approach(r, name)} | {level} | {_fmt(1 - lv['success_rate'], 100, ' %')} "
             f"| {_fmt(lv['fall_rate'], 100, ' %')} | {_fmt(lv['timeout_rate'], 100, ' %')} "
             f"| {_fmt(lv['mean_progress_timed_out_m'])} |"
-            for r in results for level, lv in r["levels"].items() if "fall_rate" in lv]
+            for r, name in zip(results, checkpoint_names(results)) for level, lv in r["levels"].items()
+            if "fall_rate" in lv]
     if not rows:
         return ""
     return ("\nHow the failed trials ended (share of all trials; a diverged simulation counts as a fall), and how far "
@@ -300,12 +316,12 @@ def chart_series(results: list[dict]) -> tuple[list[str], list[tuple[str, list[f
     the paper's bars once per task, before the first of ours."""
     levels = list(dict.fromkeys(k for r in results for k in r["levels"]))
     series, shown = [], set()
-    for r in results:
+    for r, checkpoint in zip(results, checkpoint_names(results)):
         if r["task"] in PAPER and r["task"] not in shown:
             shown.add(r["task"])
             name = APPROACHES.get(r["task"], r["task"])
             series.append((f"{name} (paper)", [PAPER[r["task"]]["success"].get(k, 0) for k in levels]))
-        series.append((_ours(r), [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]))
+        series.append((_ours(r, checkpoint), [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]))
     return levels, series
 
 
@@ -316,7 +332,9 @@ def bar_chart(results: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     levels, series = chart_series(results)
-    fig, ax = plt.subplots(figsize=(2 + 2 * len(levels), 4))
+    columns = 2
+    # the legend goes under the bars: inside, a long one hides the hard level's bars
+    fig, ax = plt.subplots(figsize=(2 + 2 * len(levels), 3.2 + 0.2 * math.ceil(len(series) / columns)))
     width = 0.8 / len(series)
     for k, (name, values) in enumerate(series):
         hatch = "//" if name.endswith("(paper)") else None
@@ -324,7 +342,7 @@ def bar_chart(results: list[dict], path: Path) -> None:
     ax.set_xticks(np.arange(len(levels)) + 0.4 - width / 2, levels)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 100)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=columns, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -370,13 +388,13 @@ def comparison(results: list[dict]) -> str:
             if "per_terrain" not in by:
                 raise UsageError(f"compare: {r['checkpoint']} holds no per-terrain sums for {level}; "
                                  "benchmark it again with this benchmark.py")
-    base = results[0]
-    lines = [f"Against {Path(base['checkpoint']).name}{_overrides_note(base)}, on the same trials ({base['terrain']}, "
+    base, names = results[0], checkpoint_names(results)
+    lines = [f"Against {names[0]}{_overrides_note(base)}, on the same trials ({base['terrain']}, "
              f"{base['trials_per_terrain']} trials per terrain); ± one standard error of the difference, resampling "
              "whole terrains paired across the two", "",
              "| checkpoint | level | " + " | ".join(label for label, *_ in COMPARED) + " |",
              "| --- | --- |" + " --- |" * len(COMPARED)]
-    for r in results:
+    for r, checkpoint in zip(results, names):
         for level in (lv for lv in T.LEVELS if lv in base["levels"] and lv in r["levels"]):
             b, n = base["levels"][level]["per_terrain"], r["levels"][level]["per_terrain"]
             if b["trials"] != n["trials"]:
@@ -394,8 +412,7 @@ def comparison(results: list[dict]) -> str:
                     shift = "–" if diff is None else f"{scale * diff:+.1f}"
                     cell += f" ({shift}" + ("" if se is None else f" ± {scale * se:.1f}") + ")"
                 cells.append(cell)
-            name = Path(r["checkpoint"]).name + _overrides_note(r)
-            lines.append(f"| {name} | {level} | " + " | ".join(cells) + " |")
+            lines.append(f"| {checkpoint}{_overrides_note(r)} | {level} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

@@ -234,6 +234,19 @@ def test_benchmark_rows_of_several_checkpoints_stay_apart():
     assert [values for _, values in series[1:]] == [[50.0], [80.0]]
 
 
+def test_benchmark_names_same_named_checkpoints_of_several_runs_by_their_folders():
+    """model_799.pt of three seeds' runs: each name grows by folders until it is its own, while a
+    file name no other checkpoint shares stays short; the same checkpoint twice keeps one name."""
+    import benchmark
+
+    paths = ["/tmp/s1/confined_hier/run_a/model_799.pt", "/tmp/s2/confined_hier/run_a/model_799.pt",
+             "/tmp/s3/confined_hier/run_b/model_799.pt", "/tmp/s3/confined_hier/run_b/model_750.pt",
+             "/tmp/s3/confined_hier/run_b/model_750.pt"]
+    names = benchmark.checkpoint_names([{"checkpoint": p} for p in paths])
+    assert names == ["s1/confined_hier/run_a/model_799.pt", "s2/confined_hier/run_a/model_799.pt",
+                     "run_b/model_799.pt", "model_750.pt", "model_750.pt"]
+    assert benchmark.checkpoint_names([{"checkpoint": "model_1.pt"}, {}]) == ["model_1.pt", ""]
+
 def test_benchmark_standard_errors_resample_whole_terrains():
     """Trials of one terrain are correlated: the spread is that of 10 terrains, not 100 trials."""
     import benchmark
