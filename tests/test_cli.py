@@ -247,6 +247,7 @@ def test_benchmark_names_same_named_checkpoints_of_several_runs_by_their_folders
                      "run_b/model_799.pt", "model_750.pt", "model_750.pt"]
     assert benchmark.checkpoint_names([{"checkpoint": "model_1.pt"}, {}]) == ["model_1.pt", ""]
 
+
 def test_benchmark_standard_errors_resample_whole_terrains():
     """Trials of one terrain are correlated: the spread is that of 10 terrains, not 100 trials."""
     import benchmark
