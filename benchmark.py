@@ -325,6 +325,18 @@ def chart_series(results: list[dict]) -> tuple[list[str], list[tuple[str, list[f
     return levels, series
 
 
+def series_colors(n: int) -> list[tuple[float, float, float, float]]:
+    """One colour per bar series, no two alike: matplotlib's default cycle repeats after 10, and a
+    run's checkpoints side by side often number more."""
+    from matplotlib import colormaps
+
+    if n <= 10:
+        return [colormaps["tab10"](k) for k in range(n)]
+    if n <= 20:
+        return [colormaps["tab20"](k) for k in range(n)]
+    return [colormaps["turbo"](k / (n - 1)) for k in range(n)]
+
+
 def bar_chart(results: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -336,9 +348,9 @@ def bar_chart(results: list[dict], path: Path) -> None:
     # the legend goes under the bars: inside, a long one hides the hard level's bars
     fig, ax = plt.subplots(figsize=(2 + 2 * len(levels), 3.2 + 0.2 * math.ceil(len(series) / columns)))
     width = 0.8 / len(series)
-    for k, (name, values) in enumerate(series):
+    for k, ((name, values), color) in enumerate(zip(series, series_colors(len(series)))):
         hatch = "//" if name.endswith("(paper)") else None
-        ax.bar(np.arange(len(levels)) + k * width, values, width, label=name, hatch=hatch)
+        ax.bar(np.arange(len(levels)) + k * width, values, width, label=name, hatch=hatch, color=color)
     ax.set_xticks(np.arange(len(levels)) + 0.4 - width / 2, levels)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 100)

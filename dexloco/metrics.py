@@ -70,9 +70,9 @@ def read_progress(path: Path, warmup: int = 0) -> tuple[np.ndarray, np.ndarray] 
 
     The success rate of the first ``warmup`` iterations of every run in the file (the first
     one's, and each resume's: its wall_s starts again below the row before) reads NaN. A run
-    resets every env at once, so until one episode length has passed only the short episodes,
-    the falls first, have finished, and the rate reads low however good the policy is;
-    counted, those rows would look like a dip right after each resume.
+    resets every env at once, so until one episode length has passed only the short episodes
+    have finished, the falls and the quick successes, and the rate reads low or high whatever
+    the policy; counted, those rows would look like a dip or a spike right after each resume.
     """
     if not path.is_file():
         return None

@@ -248,6 +248,15 @@ def test_benchmark_names_same_named_checkpoints_of_several_runs_by_their_folders
     assert benchmark.checkpoint_names([{"checkpoint": "model_1.pt"}, {}]) == ["model_1.pt", ""]
 
 
+def test_benchmark_chart_gives_every_series_its_own_colour():
+    """15 checkpoints of one run beside the paper's bars: the default cycle would repeat after 10."""
+    import benchmark
+
+    for n in (1, 10, 11, 16, 20, 21, 40):
+        colors = benchmark.series_colors(n)
+        assert len(colors) == n and len(set(colors)) == n, n
+
+
 def test_benchmark_standard_errors_resample_whole_terrains():
     """Trials of one terrain are correlated: the spread is that of 10 terrains, not 100 trials."""
     import benchmark
