@@ -196,23 +196,12 @@ def checkpoint_names(results: list[dict]) -> list[str]:
             depth[k] += 1
 
 
-def _tag(r: dict, name: str) -> str:
-    """What tells one of our results from another of its approach: the checkpoint's name
-    (checkpoint_names) and the overrides it was evaluated with (empty for neither)."""
-    return ", ".join(filter(None, (name, _overrides(r))))
-
-
-def _approach(r: dict, name: str) -> str:
-    """The approach's name, with its checkpoint and overrides, if any, so that the rows of several
-    checkpoints of one approach stay apart."""
-    tag = _tag(r, name)
-    return APPROACHES.get(r["task"], r["task"]) + (f" ({tag})" if tag else "")
-
-
-def _ours(r: dict, name: str) -> str:
-    """The label of one of our results beside the paper's row."""
-    tag = _tag(r, name)
-    return f"{APPROACHES.get(r['task'], r['task'])} (ours{', ' + tag if tag else ''})"
+def _approach(r: dict, name: str, ours: bool = False) -> str:
+    """The approach's name, with the checkpoint's name (checkpoint_names) and the overrides it was
+    evaluated with, if any, so that the rows of several checkpoints of one approach stay apart;
+    ``ours`` marks it as ours, for the rows beside the paper's."""
+    notes = ", ".join(filter(None, ("ours" if ours else "", name, _overrides(r))))
+    return APPROACHES.get(r["task"], r["task"]) + (f" ({notes})" if notes else "")
 
 
 def _overrides_note(r: dict) -> str:
@@ -253,7 +242,7 @@ def markdown(results: list[dict]) -> str:
             success.append(row(label, (_fmt(paper["success"].get(k), unit=" %") for k in levels)))
             collisions.append(row(label, (_fmt(coll.get(k)) for k in levels)))
             steps.append(row(label, (mega(paper["convergence_steps"]), "–")))
-        label = f"**{_ours(r, checkpoint)}**"
+        label = f"**{_approach(r, checkpoint, ours=True)}**"
         success.append(row(label, ours(r["levels"], "success_rate", 100, " %")))
         collisions.append(row(label, ours(r["levels"], "mean_collisions")))
         steps.append(row(label, (mega(r.get("convergence_steps")), mega(r.get("trained_env_steps")))))
@@ -321,7 +310,8 @@ def chart_series(results: list[dict]) -> tuple[list[str], list[tuple[str, list[f
             shown.add(r["task"])
             name = APPROACHES.get(r["task"], r["task"])
             series.append((f"{name} (paper)", [PAPER[r["task"]]["success"].get(k, 0) for k in levels]))
-        series.append((_ours(r, checkpoint), [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]))
+        ours = [100 * r["levels"].get(k, {}).get("success_rate", 0) for k in levels]
+        series.append((_approach(r, checkpoint, ours=True), ours))
     return levels, series
 
 
