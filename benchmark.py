@@ -19,7 +19,8 @@ trials of one terrain share its pyramids, so 10 of them are not 10 independent d
 Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and a bar chart PNG beside
 them: the paper's three tables (success, collisions, env steps), each of ours beside the
 paper's row. The env steps a run needed to converge are read from the
-progress.csv beside each checkpoint.
+progress.csv beside each checkpoint. A run directory given as checkpoint stands for its latest
+model_<it>.pt.
 
     python benchmark.py tables=A.json,B.json,C.json out=PATH.json
 
@@ -55,7 +56,8 @@ import torch
 from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry, robot
 from dexloco.cli import (RunConfig, UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
-                         make_policy, parse_int, parse_kv, pick_device, run_main, saved_env_steps, split_overrides)
+                         make_policy, parse_int, parse_kv, pick_device, resolve_checkpoint, run_main, saved_env_steps,
+                         split_overrides)
 from dexloco.metrics import APPROACHES, PAPER, convergence_steps, paired_difference, read_progress, terrain_se
 from dexloco.provenance import device_name, versions
 from envs import terrain as T
@@ -493,7 +495,7 @@ def main(argv: list[str]) -> int:
     actions = own.get("actions", "mean")
     if actions not in ACTIONS:
         raise UsageError(f"actions must be one of {', '.join(ACTIONS)}, got {actions!r}")
-    loaded = [(path, *load_checkpoint(path)) for path in checkpoints]  # every input checked before any work
+    loaded = [(path, *load_checkpoint(path)) for path in map(resolve_checkpoint, checkpoints)]  # every input checked before any work
     levels = [lv for lv in own.get("levels", ",".join(T.LEVELS)).split(",") if lv]
     terrain = evaluation_terrain(envs_per_level, seed, own.get("terrain"), levels)
     out = output_path(own.get("out"))

@@ -3,7 +3,8 @@
     python play.py checkpoint=PATH [num_envs=1] [level=hard] [seed=0] [steps=N] [device=cpu]
                    [out=DIR] [video=true] [export=onnx]
 
-The env is rebuilt from the run config saved in the checkpoint, on an unseen terrain
+``checkpoint`` is a model_<it>.pt or a run directory (its latest model_<it>.pt). The env is
+rebuilt from the run config saved in the checkpoint, on an unseen terrain
 (evaluation seeds), without observation noise or domain randomisation. Writes to ``out``
 (default: play/<checkpoint name>_<level>_s<seed> beside the checkpoint; never over an
 existing folder): ``trajectory.npz``, ``path.png`` and, where OpenGL is available,
@@ -27,7 +28,7 @@ import torch
 from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry, robot
 from dexloco.cli import (UsageError, atomic_write_json, eval_env_cfg, load_checkpoint, make_policy, parse_int,
-                         parse_kv, pick_device, run_main, split_overrides)
+                         parse_kv, pick_device, resolve_checkpoint, run_main, split_overrides)
 from dexloco.config import to_dict
 from envs import terrain as T
 from rewards import terms
@@ -72,7 +73,8 @@ def export_onnx(runner, env, out: Path) -> None:
 def main(argv: list[str]) -> int:
     args = parse_kv(argv)
     own, env_over, _ = split_overrides(args, OWNED)
-    checkpoint, run = load_checkpoint(own.get("checkpoint", ""))
+    ckpt_path = resolve_checkpoint(own.get("checkpoint", ""))
+    checkpoint, run = load_checkpoint(ckpt_path)
     level = own.get("level", "hard")
     if level not in T.LEVELS:
         raise UsageError(f"level must be one of {', '.join(T.LEVELS)}, got {level!r}")
@@ -87,7 +89,6 @@ def main(argv: list[str]) -> int:
         raise UsageError(f"video must be true or false, got {video!r}")
     cfg = eval_env_cfg(run.env, {"num_envs": num_envs, "terrain.levels": json.dumps({level: 1.0}),
                                  "terrain.seed": EVAL_SEED_OFFSET + seed, "terrain.file": "", **env_over})
-    ckpt_path = Path(own["checkpoint"])
     out = Path(own["out"]) if "out" in own else ckpt_path.parent / "play" / f"{ckpt_path.stem}_{level}_s{seed}"
     env = registry.make_env(run.task, cfg=cfg, device=device)
     policy, runner = make_policy(env, run, checkpoint, device)

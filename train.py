@@ -1,7 +1,7 @@
 """Train a dexloco task with rsl-rl's PPO.
 
     python train.py task=confined_hier [num_envs=4096] [max_iterations=1500] [max_minutes=M] [seed=0] [device=cuda]
-                    [run_name=NAME] [resume=PATH] [log_root=logs] [section.field=value ...]
+                    [run_name=NAME] [resume=PATH|RUN_DIR] [log_root=logs] [section.field=value ...]
                     [train.section.field=value ...]
 
 Writes logs/<task>/<timestamp>[_<run_name>]/: config.json (the resolved env and train configs),
@@ -9,6 +9,7 @@ tensorboard events, progress.csv (one row per iteration) and model_<it>.pt check
 written atomically and carrying its run config. One progress line per iteration with an ETA.
 ``max_minutes`` ends the run cleanly (with a checkpoint) once that much time has passed; resume
 continues it: the env-step count, the goal curriculum and the earlier progress rows carry over.
+``resume=RUN_DIR`` takes that run's latest model_<it>.pt.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from rsl_rl.runners import OnPolicyRunner
 
 from dexloco import registry
 from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_json, load_checkpoint, parse_int,
-                         parse_kv, pick_device, run_main, saved_env_steps, split_overrides)
+                         parse_kv, pick_device, resolve_checkpoint, run_main, saved_env_steps, split_overrides)
 from dexloco.config import apply_overrides
 from dexloco.distributed import any_rank, context_from_env, init_cpu_group, leave_group, rank_device, rank_seeds
 from dexloco.managers import GoalCurriculum, find_manager
@@ -163,11 +164,12 @@ def main(argv: list[str]) -> int:
         device = rank_device(ctx, pick_device(own.get("device")))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    checkpoint, previous = None, None
+    checkpoint, previous, resume = None, None, None
     if own.get("resume"):
-        checkpoint, previous = load_checkpoint(own["resume"])
+        resume = resolve_checkpoint(own["resume"])
+        checkpoint, previous = load_checkpoint(resume)
         if previous.task != task:
-            raise UsageError(f"resume: {own['resume']} was trained on {previous.task!r}, not {task!r}")
+            raise UsageError(f"resume: {resume} was trained on {previous.task!r}, not {task!r}")
         env_cfg, train_cfg = previous.env, previous.train
     else:
         env_cfg, train_cfg = spec.env_cfg(), spec.train_cfg()
@@ -189,7 +191,7 @@ def main(argv: list[str]) -> int:
     if "run_name" in own:
         train_over["run_name"] = own["run_name"]
     env_cfg = apply_overrides(env_cfg, env_over)
-    train_cfg = apply_overrides(train_cfg, {"experiment_name": task, **train_over})
+    train_cfg = apply_overrides(train_cfg, {"experiment_name": task, **train_over}, prefix="train.")
     command = "python train.py " + " ".join(shlex.quote(a) for a in argv)
     run = RunConfig(task, env_cfg, train_cfg, world_size=ctx.world_size, command=command)
     if ctx.distributed:  # each rank its own terrains and noise; the saved config is rank 0's
@@ -218,8 +220,8 @@ def main(argv: list[str]) -> int:
         if curriculum is not None and saved_curriculum is not None:
             curriculum.load_state_dict(saved_curriculum)
             print(f"[train] goal curriculum continued: mean distance {float(curriculum.distance.mean()):.2f} m")
-        copied = copy_history(Path(own["resume"]), csv_path, start_it) if csv_path is not None else 0
-        print(f"[train] resumed from {own['resume']} at iteration {start_it} after {start_steps:,} env steps"
+        copied = copy_history(resume, csv_path, start_it) if csv_path is not None else 0
+        print(f"[train] resumed from {resume} at iteration {start_it} after {start_steps:,} env steps"
               f" ({copied} earlier progress rows kept)")
     say = print if ctx.is_main else (lambda *a, **k: None)  # one voice: rank 0 speaks for all ranks
     steps_per_it = train_cfg.num_steps_per_env * env_cfg.num_envs

@@ -182,13 +182,34 @@ class RunConfig:
         return RunConfig(data["task"], env, train, int(data.get("world_size", 1)), data.get("command", ""))
 
 
-def load_checkpoint(path: str) -> tuple[dict, RunConfig]:
-    """Load a checkpoint and the run config stored in it; clear errors for missing or bad files."""
-    p = Path(path)
+def latest_model(folder: Path) -> Path | None:
+    """The highest-numbered ``model_<it>.pt`` in ``folder``, None if there is none. By pattern, so
+    that ``model_best.pt`` or a half-written ``model_300.pt.tmp`` is never taken for it."""
+    found = [p for p in folder.glob("model_*.pt") if p.stem.removeprefix("model_").isdigit()]
+    return max(found, key=lambda p: int(p.stem.removeprefix("model_")), default=None)
+
+
+def resolve_checkpoint(path: str) -> Path:
+    """The checkpoint file ``path`` names: the file itself, or for a run directory its latest
+    ``model_<it>.pt`` (as legged_gym loads a run's last checkpoint), announced on stderr."""
     if not path:
         raise UsageError("checkpoint=PATH is required")
+    p = Path(path)
+    if p.is_dir():
+        latest = latest_model(p)
+        if latest is None:
+            raise UsageError(f"checkpoint: directory {p} holds no model_<it>.pt")
+        print(f"[checkpoint] {p} is a run directory: using its latest, {latest.name}", file=sys.stderr, flush=True)
+        return latest
     if not p.is_file():
         raise UsageError(f"checkpoint not found: {p}")
+    return p
+
+
+def load_checkpoint(path: str | Path) -> tuple[dict, RunConfig]:
+    """Load a checkpoint (a file, or a run directory's latest) and the run config stored in it;
+    clear errors for missing or bad files."""
+    p = resolve_checkpoint(str(path))
     try:
         data = torch.load(p, map_location="cpu", weights_only=False)
     except Exception as exc:  # a torn or foreign file: pickle, zip and torch errors alike
@@ -208,8 +229,7 @@ def load_checkpoint(path: str) -> tuple[dict, RunConfig]:
 def shipped_checkpoint(task: str) -> Path | None:
     """The policy shipped under pretrained/<task>/ (its latest model_<it>.pt), None if there is none.
     Found by pattern, so that shipping a new checkpoint leaves no stale default behind."""
-    found = [p for p in (PRETRAINED / task).glob("model_*.pt") if p.stem.removeprefix("model_").isdigit()]
-    return max(found, key=lambda p: int(p.stem.removeprefix("model_")), default=None)
+    return latest_model(PRETRAINED / task)
 
 
 def saved_env_steps(checkpoint: dict) -> int | None:

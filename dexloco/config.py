@@ -41,10 +41,22 @@ def valid_keys(cfg: Any, prefix: str = "") -> list[str]:
     return keys
 
 
-def _unknown(key: str, root: Any) -> ConfigError:
-    close = difflib.get_close_matches(key, valid_keys(root), n=3, cutoff=0.5)
-    hint = f"; closest valid keys: {', '.join(close)}" if close else ""
-    return ConfigError(f"unknown config key {key!r}{hint}")
+def _unknown(key: str, root: Any, prefix: str = "") -> ConfigError:
+    """The error for ``key`` (shown as ``prefix + key``): its closest valid keys, or where none is
+    close (``train.algorithm.lr``), the fields of the deepest section the key did reach."""
+    keys = valid_keys(root)
+    close = difflib.get_close_matches(key, keys, n=3, cutoff=0.5)
+    if close:
+        return ConfigError(f"unknown config key {prefix + key!r}; closest valid keys: "
+                           + ", ".join(prefix + c for c in close))
+    parts = key.split(".")
+    section = next((".".join(parts[:n]) for n in range(len(parts) - 1, 0, -1) if ".".join(parts[:n]) in keys), "")
+    depth = section.count(".") + 1 if section else 0
+    below = [k for k in keys if k.startswith(section + "." if section else "") and k.count(".") == depth]
+    where = (f"{prefix + section}'s fields" if section
+             else f"the {prefix.rstrip('.') + ' ' if prefix else ''}config's top-level fields")
+    return ConfigError(f"unknown config key {prefix + key!r}; {where}: "
+                       + ", ".join(k.rpartition(".")[2] for k in below))
 
 
 def _is_optional(tp: Any) -> tuple[bool, Any]:
@@ -144,54 +156,50 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
 
-def apply_overrides(cfg: T, overrides: dict[str, Any]) -> T:
+def apply_overrides(cfg: T, overrides: dict[str, Any], prefix: str = "") -> T:
     """A copy of ``cfg`` with each dotted ``key: value`` applied; the original is untouched.
 
     Dict-valued fields (reward terms, terrain levels) take their entries as path segments too:
-    ``rewards.collision.weight=-2``; a new reward term needs its whole entry as JSON.
+    ``rewards.collision.weight=-2``; a new reward term needs its whole entry as JSON. Errors
+    name each key as ``prefix + key``, the way the user wrote it (``train.`` for runner keys).
     """
     out = copy_cfg(cfg)
     for key, value in overrides.items():
-        _set(out, key, value, out)
+        _set(out, key, value, out, prefix)
     return out
 
 
-def _set(node: Any, key: str, value: Any, root: Any) -> None:
+def _set(node: Any, key: str, value: Any, root: Any, prefix: str = "", start: int = 0) -> None:
+    """Set the field that ``key``'s parts from ``start`` on name below ``node``; errors name the
+    whole key, so that a misspelling under a dict entry reads as the user wrote it."""
     parts = key.split(".")
-    path = []
-    for depth, part in enumerate(parts):
-        last = depth == len(parts) - 1
-        path.append(part)
-        if dataclasses.is_dataclass(node):
-            fields = {f.name: f for f in dataclasses.fields(node) if not f.name.startswith("_")}
-            if part not in fields:
-                raise _unknown(key, root)
-            hint = _hints(type(node))[part]
-            if last:
-                setattr(node, part, coerce(value, hint, key))
-                return
-            child = getattr(node, part)
-            if isinstance(child, dict):
-                kt, vt = typing.get_args(hint)
-                rest = ".".join(parts[depth + 1:])
-                _set_in_dict(child, rest, value, vt, key, root)
-                return
-            node = child
-        else:
-            raise _unknown(key, root)
+    for depth in range(start, len(parts)):
+        part = parts[depth]
+        if not dataclasses.is_dataclass(node):
+            raise _unknown(key, root, prefix)
+        fields = {f.name for f in dataclasses.fields(node) if not f.name.startswith("_")}
+        if part not in fields:
+            raise _unknown(key, root, prefix)
+        hint = _hints(type(node))[part]
+        if depth == len(parts) - 1:
+            setattr(node, part, coerce(value, hint, prefix + key))
+            return
+        child = getattr(node, part)
+        if isinstance(child, dict):
+            _set_in_dict(child, key, depth + 1, value, typing.get_args(hint)[1], root, prefix)
+            return
+        node = child
 
 
-def _set_in_dict(mapping: dict, rest: str, value: Any, value_type: Any, key: str, root: Any) -> None:
-    name, _, sub = rest.partition(".")
-    if not sub:
-        mapping[name] = coerce(value, value_type, key)
+def _set_in_dict(mapping: dict, key: str, depth: int, value: Any, value_type: Any, root: Any, prefix: str) -> None:
+    parts = key.split(".")
+    name = parts[depth]
+    if depth == len(parts) - 1:
+        mapping[name] = coerce(value, value_type, prefix + key)
         return
-    if name not in mapping:
-        raise _unknown(key, root)
-    entry = mapping[name]
-    if not dataclasses.is_dataclass(entry):
-        raise _unknown(key, root)
-    _set(entry, sub, value, root)
+    if name not in mapping or not dataclasses.is_dataclass(mapping[name]):
+        raise _unknown(key, root, prefix)
+    _set(mapping[name], key, value, root, prefix, depth + 1)
 
 
 def copy_cfg(cfg: T) -> T:

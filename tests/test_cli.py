@@ -52,9 +52,11 @@ def test_train_writes_config_checkpoints_progress(trained):
 
 def test_resume_continues(trained, tmp_path):
     _, run_dir, _ = trained
-    res = run("train.py", "task=confined_hier", f"resume={run_dir / 'model_1.pt'}", "max_iterations=1",
+    # the run directory stands for its latest checkpoint, as legged_gym's load_run does
+    res = run("train.py", "task=confined_hier", f"resume={run_dir}", "max_iterations=1",
               "num_envs=4", f"log_root={tmp_path}")
     assert res.returncode == 0, res.stderr[-2000:]
+    assert "using its latest, model_1.pt" in res.stderr and f"resumed from {run_dir / 'model_1.pt'}" in res.stdout
     new_dir = next((tmp_path / "confined_hier").iterdir())
     assert (new_dir / "model_2.pt").is_file(), sorted(p.name for p in new_dir.iterdir())
     assert "resumed from" in res.stdout
@@ -324,6 +326,9 @@ def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
     ("train.py", ["task=confined_nope"], "unknown task 'confined_nope'"),
     ("train.py", ["task=confined_hier", "sim.nconmx=3"], "unknown config key 'sim.nconmx'"),
     ("train.py", ["task=confined_hier", "sim.nconmax=many"], "not a valid int"),
+    ("train.py", ["task=confined_hier", "train.algorithm.learning_rte=1"],
+     "unknown config key 'train.algorithm.learning_rte'; closest valid keys: train.algorithm.learning_rate"),
+    ("train.py", ["task=confined_hier", "resume=docs"], "directory docs holds no model_<it>.pt"),
     ("train.py", ["task=confined_hier", "max_iterations=two"], "max_iterations must be an integer"),
     ("train.py", ["task=confined_hier", "resume=/nonexistent/model.pt"], "checkpoint not found"),
     ("play.py", ["checkpoint=/nonexistent/model.pt"], "checkpoint not found"),

@@ -10,7 +10,7 @@ import torch
 import warp as wp
 from rsl_rl.runners import OnPolicyRunner
 
-from cfg.base import ConfinedEnvCfg, PlannerCfg, RewardTermCfg
+from cfg.base import ConfinedEnvCfg, PlannerCfg, RewardTermCfg, TrainCfg
 from dexloco import registry
 from dexloco.config import ConfigError, apply_overrides, from_dict, to_dict
 from dexloco.managers import DomainRandomization, GoalCurriculum
@@ -358,6 +358,10 @@ def test_config_overrides_are_strict():
         apply_overrides(cfg, {"sim.nconmax": "lots"})
     with pytest.raises(ConfigError, match="rewards.colision"):
         apply_overrides(cfg, {"rewards.colision.weight": 1})
+    with pytest.raises(ConfigError, match=r"key 'rewards.collision.wieght'; closest valid keys: rewards.collision.weight"):
+        apply_overrides(cfg, {"rewards.collision.wieght": 1})  # below a dict entry the error still names the whole key
+    with pytest.raises(ConfigError, match=r"key 'train.ppo.lr'; the train config's top-level fields: .*, algorithm, "):
+        apply_overrides(TrainCfg(), {"ppo.lr": "1e-3"}, prefix="train.")  # nothing close: what there is instead
     added = apply_overrides(cfg, {"rewards.progress": '{"func": "target_speed", "weight": 1, "params": {"max_speed": 0.4}}'})
     assert added.rewards["progress"].func == "target_speed" and added.rewards["progress"].params == {"max_speed": 0.4}
     with pytest.raises(ConfigError, match="rewards.progress.fnc"):
