@@ -1,7 +1,10 @@
 """The paper's evaluation: success rate, collisions and time to goal on unseen terrains.
 
-    python benchmark.py checkpoint=PATH [checkpoint=PATH2 ...] [envs_per_level=100] [trials=10] [levels=easy,medium,hard]
+    python benchmark.py [checkpoint=PATH ...] [task=A,B] [envs_per_level=100] [trials=10] [levels=easy,medium,hard]
                         [seed=0] [terrain=FILE.npz] [device=cuda] [batch=3000] [actions=mean] [out=PATH.json]
+
+Without ``checkpoint=``, the policies shipped under pretrained/ (all three tasks, or those ``task``
+names): ``python benchmark.py`` alone evaluates the README's results table.
 
 Protocol (as the paper): 100 easy, 100 medium and 100 hard terrains drawn from evaluation seeds
 (disjoint from every training seed), 10 trials each = 3000 trials, one episode per trial, no
@@ -55,16 +58,16 @@ import torch
 
 from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry, robot
-from dexloco.cli import (RunConfig, UsageError, atomic_write_bytes, atomic_write_json, eval_env_cfg, load_checkpoint,
-                         make_policy, parse_int, parse_kv, pick_device, resolve_checkpoint, run_main, saved_env_steps,
-                         split_overrides)
+from dexloco.cli import (RunConfig, UsageError, atomic_write_bytes, atomic_write_json, check_task, eval_env_cfg,
+                         load_checkpoint, make_policy, parse_int, parse_kv, pick_device, resolve_checkpoint, run_main,
+                         saved_env_steps, shipped_policy, split_overrides)
 from dexloco.metrics import APPROACHES, PAPER, convergence_steps, paired_difference, read_progress, terrain_se
 from dexloco.provenance import device_name, versions
 from envs import terrain as T
 from envs.confined import max_episode_length, resolve_backend
 from rewards import terms
 
-OWNED = {"checkpoint", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "actions", "out"}
+OWNED = {"checkpoint", "task", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "actions", "out"}
 ACTIONS = ("mean", "sample")
 # Our collision count split by body group (per policy step, summed over the trial), and the
 # count nearest the authors' (trunk, thighs and calves, no hips): contacts that begin, so a calf
@@ -485,8 +488,6 @@ def main(argv: list[str]) -> int:
     own, env_over, train_over = split_overrides(args, OWNED)
     if train_over:
         raise UsageError(f"benchmark.py evaluates and does not train: train.{next(iter(train_over))} has no effect here")
-    if not checkpoints:
-        raise UsageError("checkpoint=PATH is required (repeat it to compare several)")
     envs_per_level = parse_int("envs_per_level", own.get("envs_per_level", "100"), 1)
     trials = parse_int("trials", own.get("trials", "10"), 1)
     seed = parse_int("seed", own.get("seed", "0"), 0)
@@ -495,7 +496,12 @@ def main(argv: list[str]) -> int:
     actions = own.get("actions", "mean")
     if actions not in ACTIONS:
         raise UsageError(f"actions must be one of {', '.join(ACTIONS)}, got {actions!r}")
-    loaded = [(path, *load_checkpoint(path)) for path in map(resolve_checkpoint, checkpoints)]  # every input checked before any work
+    tasks = [t for t in own.get("task", "").split(",") if t]
+    paths = ([resolve_checkpoint(c) for c in checkpoints] if checkpoints
+             else [shipped_policy(t) for t in tasks or registry.task_names()])
+    loaded = [(path, *load_checkpoint(path)) for path in paths]  # every input checked before any work
+    for path, _, run in loaded:
+        check_task(path, run, tasks)
     levels = [lv for lv in own.get("levels", ",".join(T.LEVELS)).split(",") if lv]
     terrain = evaluation_terrain(envs_per_level, seed, own.get("terrain"), levels)
     out = output_path(own.get("out"))

@@ -1,14 +1,15 @@
 """Replay a checkpoint: a video, a figure of the terrain with the trunk path, the trajectory.
 
-    python play.py checkpoint=PATH [num_envs=1] [level=hard] [seed=0] [steps=N] [device=cpu]
-                   [out=DIR] [video=true] [export=onnx]
+    python play.py [checkpoint=PATH] [task=confined_hier] [num_envs=1] [level=hard] [seed=0] [steps=N]
+                   [device=cpu] [out=DIR] [video=true] [export=onnx]
 
-``checkpoint`` is a model_<it>.pt or a run directory (its latest model_<it>.pt). The env is
-rebuilt from the run config saved in the checkpoint, on an unseen terrain
-(evaluation seeds), without observation noise or domain randomisation. Writes to ``out``
-(default: play/<checkpoint name>_<level>_s<seed> beside the checkpoint; never over an
-existing folder): ``trajectory.npz``, ``path.png`` and, where OpenGL is available,
-``rollout.gif`` (see dexloco/render.py for MUJOCO_GL). ``export=onnx`` writes
+``checkpoint`` is a model_<it>.pt or a run directory (its latest model_<it>.pt); without it,
+the policy shipped under pretrained/<task>/ (``task`` defaults to confined_hier). The env is
+rebuilt from the run config saved in the checkpoint, on an unseen terrain (evaluation seeds),
+without observation noise or domain randomisation. Writes to ``out`` (default:
+play/<checkpoint name>_<level>_s<seed> beside the checkpoint, under logs/play/<task>/ for a
+shipped one; never over an existing folder): ``trajectory.npz``, ``path.png`` and, where
+OpenGL is available, ``rollout.gif`` (see dexloco/render.py for MUJOCO_GL). ``export=onnx`` writes
 ``policy.onnx`` and ``policy.json`` (observation layout and scales) instead of a rollout.
 """
 
@@ -27,13 +28,14 @@ import torch
 
 from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry, robot
-from dexloco.cli import (UsageError, atomic_write_json, eval_env_cfg, load_checkpoint, make_policy, parse_int,
-                         parse_kv, pick_device, resolve_checkpoint, run_main, split_overrides)
+from dexloco.cli import (UsageError, atomic_write_json, check_task, eval_env_cfg, load_checkpoint, make_policy,
+                         parse_int, parse_kv, pick_device, resolve_checkpoint, run_main, shipped_policy,
+                         split_overrides)
 from dexloco.config import to_dict
 from envs import terrain as T
 from rewards import terms
 
-OWNED = {"checkpoint", "num_envs", "level", "seed", "steps", "device", "out", "video", "export"}
+OWNED = {"checkpoint", "task", "num_envs", "level", "seed", "steps", "device", "out", "video", "export"}
 
 
 def fresh_dir(path: Path) -> Path:
@@ -73,8 +75,11 @@ def export_onnx(runner, env, out: Path) -> None:
 def main(argv: list[str]) -> int:
     args = parse_kv(argv)
     own, env_over, _ = split_overrides(args, OWNED)
-    ckpt_path = resolve_checkpoint(own.get("checkpoint", ""))
+    task = own.get("task")
+    given = own.get("checkpoint")
+    ckpt_path = resolve_checkpoint(given) if given else shipped_policy(task or "confined_hier")
     checkpoint, run = load_checkpoint(ckpt_path)
+    check_task(ckpt_path, run, [task] if task else [])
     level = own.get("level", "hard")
     if level not in T.LEVELS:
         raise UsageError(f"level must be one of {', '.join(T.LEVELS)}, got {level!r}")
@@ -89,7 +94,8 @@ def main(argv: list[str]) -> int:
         raise UsageError(f"video must be true or false, got {video!r}")
     cfg = eval_env_cfg(run.env, {"num_envs": num_envs, "terrain.levels": json.dumps({level: 1.0}),
                                  "terrain.seed": EVAL_SEED_OFFSET + seed, "terrain.file": "", **env_over})
-    out = Path(own["out"]) if "out" in own else ckpt_path.parent / "play" / f"{ckpt_path.stem}_{level}_s{seed}"
+    beside = ckpt_path.parent / "play" if given else Path("logs") / "play" / run.task  # pretrained/ stays as shipped
+    out = Path(own["out"]) if "out" in own else beside / f"{ckpt_path.stem}_{level}_s{seed}"
     env = registry.make_env(run.task, cfg=cfg, device=device)
     policy, runner = make_policy(env, run, checkpoint, device)
     out = fresh_dir(out)

@@ -232,6 +232,27 @@ def shipped_checkpoint(task: str) -> Path | None:
     return latest_model(PRETRAINED / task)
 
 
+def shipped_policy(task: str) -> Path:
+    """The checkpoint play.py and benchmark.py use when given no ``checkpoint=``: the policy
+    shipped for ``task``, announced on stderr."""
+    registry.get(task)  # an unknown task fails here, with the closest names
+    found = shipped_checkpoint(task)
+    if found is None:
+        raise UsageError(f"no policy shipped for {task} under {PRETRAINED / task}; give checkpoint=PATH")
+    if found.is_relative_to(Path.cwd()):  # as a user would have typed it from the repository
+        found = found.relative_to(Path.cwd())
+    print(f"[checkpoint] no checkpoint= given: the shipped {task} policy, {found}", file=sys.stderr, flush=True)
+    return found
+
+
+def check_task(path: Path, run: RunConfig, tasks: list[str]) -> None:
+    """With both ``checkpoint=`` and ``task=`` given, the checkpoint must be of one of those tasks."""
+    for task in tasks:
+        registry.get(task)  # a misspelt task= is named as such, not as a mismatch
+    if tasks and run.task not in tasks:
+        raise UsageError(f"checkpoint {path} was trained on {run.task!r}, not {' or '.join(map(repr, tasks))}")
+
+
 def saved_env_steps(checkpoint: dict) -> int | None:
     """The env steps a checkpoint says its policy trained on over all its runs (train.py writes
     ``infos.env_steps``); None for one written before that count was kept."""

@@ -18,9 +18,9 @@ from tests.conftest import ROOT
 SMALL = ["num_envs=8", "train.num_steps_per_env=8"]
 
 
-def run(script: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
+def run(script: str, *args: str, timeout: int = 600, cwd: Path = ROOT) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT)
+                          timeout=timeout, cwd=cwd)
 
 
 def tree(path: Path) -> set[str]:
@@ -332,7 +332,10 @@ def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
     ("train.py", ["task=confined_hier", "max_iterations=two"], "max_iterations must be an integer"),
     ("train.py", ["task=confined_hier", "resume=/nonexistent/model.pt"], "checkpoint not found"),
     ("play.py", ["checkpoint=/nonexistent/model.pt"], "checkpoint not found"),
-    ("benchmark.py", [], "checkpoint=PATH is required"),
+    ("benchmark.py", ["task=confined_nope"], "unknown task 'confined_nope'"),
+    ("benchmark.py", [f"checkpoint={shipped_checkpoint('confined_hier')}", "task=confined_e2e,confined_param"],
+     "was trained on 'confined_hier', not 'confined_e2e' or 'confined_param'"),
+    ("play.py", ["task=confined_hierr"], "unknown task 'confined_hierr' (did you mean 'confined_hier'?)"),
     ("benchmark.py", ["tables="], "tables= needs at least one benchmark JSON"),
     ("benchmark.py", ["compare=a.json,b.json"], "compare writes Markdown: out must name a .md file"),
     ("benchmark.py", ["compare=a.json", "seed=1"], "compare= sets earlier results side by side and takes only out="),
@@ -450,13 +453,14 @@ def test_graph_parity_check_runs_on_cpu(tmp_path):
 @pytest.mark.parametrize("task", ["confined_e2e", "confined_hier", "confined_param"])
 def test_shipped_policies_replay_on_cpu(tmp_path, task):
     """pretrained/<task> replays with play.py on a CPU machine; the trunk stays up, and every
-    shipped policy (each succeeds on most easy terrains) heads down the tunnel."""
+    shipped policy (each succeeds on most easy terrains) heads down the tunnel. Given a task and no
+    checkpoint, play.py takes the shipped one and writes under logs/play/, not into pretrained/."""
     checkpoint = shipped_checkpoint(task)
     assert checkpoint is not None, f"pretrained/{task} holds no checkpoint"
-    out = tmp_path / "play"
-    res = run("play.py", f"checkpoint={checkpoint}", "steps=150", "level=easy", "video=false",
-              "device=cpu", f"out={out}")
+    res = run("play.py", f"task={task}", "steps=150", "level=easy", "video=false", "device=cpu", cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
+    assert f"the shipped {task} policy, {checkpoint}" in res.stderr
+    out = tmp_path / "logs" / "play" / task / f"{checkpoint.stem}_easy_s0"
     trunk = np.load(out / "trajectory.npz")["trunk_pos"]
     assert len(trunk) == 150 and trunk[:, 2].min() > 0.1, "it stays on its feet for 3 s"
     assert trunk[-1, 0] - trunk[0, 0] > 0.5, "a policy that succeeds covers half a metre in 3 s"
