@@ -50,9 +50,9 @@ def _unknown(key: str, root: Any, prefix: str = "") -> ConfigError:
         return ConfigError(f"unknown config key {prefix + key!r}; closest valid keys: "
                            + ", ".join(prefix + c for c in close))
     parts = key.split(".")
-    section = next((".".join(parts[:n]) for n in range(len(parts) - 1, 0, -1) if ".".join(parts[:n]) in keys), "")
-    depth = section.count(".") + 1 if section else 0
-    below = [k for k in keys if k.startswith(section + "." if section else "") and k.count(".") == depth]
+    reached = (".".join(parts[:n]) for n in range(len(parts) - 1, 0, -1))
+    section = next((s for s in reached if s in keys), "")
+    below = [k for k in keys if k.rpartition(".")[0] == section]
     where = (f"{prefix + section}'s fields" if section
              else f"the {prefix.rstrip('.') + ' ' if prefix else ''}config's top-level fields")
     return ConfigError(f"unknown config key {prefix + key!r}; {where}: "

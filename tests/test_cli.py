@@ -59,7 +59,6 @@ def test_resume_continues(trained, tmp_path):
     assert "using its latest, model_1.pt" in res.stderr and f"resumed from {run_dir / 'model_1.pt'}" in res.stdout
     new_dir = next((tmp_path / "confined_hier").iterdir())
     assert (new_dir / "model_2.pt").is_file(), sorted(p.name for p in new_dir.iterdir())
-    assert "resumed from" in res.stdout
     cfg = json.loads((new_dir / "config.json").read_text())
     assert cfg["env"]["num_envs"] == 4 and cfg["train"]["num_steps_per_env"] == 8, "the saved config is reused"
     # two iterations of 8 envs x 8 steps, then one of 4 x 8: counted, not inferred from the iteration
