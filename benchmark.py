@@ -69,6 +69,7 @@ from rewards import terms
 
 OWNED = {"checkpoint", "task", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "actions", "out"}
 ACTIONS = ("mean", "sample")
+PROGRESS_EVERY_S = 15.0  # a CPU rollout of 3000 trials takes minutes; a GPU one seconds, and stays quiet
 # Our collision count split by body group (per policy step, summed over the trial), and the
 # count nearest the authors' (trunk, thighs and calves, no hips): contacts that begin, so a calf
 # resting on a pyramid for a second counts once rather than 50 times.
@@ -92,8 +93,9 @@ def evaluation_terrain(envs_per_level: int, seed: int, file: str | None, levels:
 
 
 def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int, device: str, seed: int,
-               env_over: dict, sample: bool = False) -> dict[str, np.ndarray]:
-    """One episode per (terrain, trial); returns per-trial arrays in terrain-major order."""
+               env_over: dict, sample: bool = False, label: str = "") -> dict[str, np.ndarray]:
+    """One episode per (terrain, trial); returns per-trial arrays in terrain-major order. With a
+    ``label``, a rollout that runs longer than PROGRESS_EVERY_S reports how far it has got."""
     ids = torch.arange(terrain.num_envs).repeat_interleave(trials)
     cases = terrain.subset(ids)
     cfg = eval_env_cfg(run.env, {"num_envs": cases.num_envs, "seed": seed, **env_over})
@@ -113,8 +115,10 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
     start_x, goal_x = float(cases.start_xy[0]), float(cases.goal_xy[0])
     furthest = torch.full((n,), start_x, device=dev)
     obs = env.get_observations()
+    steps = base.max_episode_length + 1
+    started = reported = time.perf_counter()
     with torch.inference_mode():
-        for t in range(base.max_episode_length + 1):
+        for t in range(steps):
             active = ~finished
             # capped: a robot that misses the goal circle and runs on out of the tunnel gets no more
             furthest = torch.where(active, torch.maximum(furthest, base.trunk_pos[:, 0].clamp(max=goal_x)), furthest)
@@ -130,8 +134,15 @@ def run_trials(task: str, run, checkpoint: dict, terrain: T.Terrain, trials: int
             fell |= newly & base.fell  # a diverged world counts as a fall, as in training
             duration = torch.where(newly, torch.full_like(duration, (t + 1) * base.dt), duration)
             finished |= dones
-            if t % 50 == 49 and bool(finished.all()):
-                break
+            if t % 50 == 49:  # the loop's one host sync, every 50 steps
+                if bool(finished.all()):
+                    break
+                now = time.perf_counter()
+                if label and now - reported > PROGRESS_EVERY_S:
+                    reported = now
+                    print(f"[benchmark] {label}: policy step {t + 1}/{steps}, {float(finished.float().mean()):.0%} "
+                          f"of {n} trials ended, at most {(now - started) / (t + 1) * (steps - t - 1):.0f} s more",
+                          file=sys.stderr, flush=True)
     base.sim.raise_on_overflow()
     return {"success": success.cpu().numpy(), "fell": fell.cpu().numpy(), "collisions": collisions.cpu().numpy(),
             "collisions_by_group": by_group.cpu().numpy(), "collision_onsets": onsets.cpu().numpy(),
@@ -513,7 +524,7 @@ def main(argv: list[str]) -> int:
         for c0 in range(0, terrain.num_envs, per_chunk):
             chunk = terrain.subset(range(c0, min(terrain.num_envs, c0 + per_chunk)))
             parts.append(run_trials(run.task, run, checkpoint, chunk, trials, device, seed, env_over,
-                                    sample=actions == "sample"))
+                                    sample=actions == "sample", label=Path(path).name))
             done = min(terrain.num_envs, c0 + per_chunk)
             elapsed = time.perf_counter() - start
             eta = elapsed / done * (terrain.num_envs - done) + elapsed * (len(loaded) - k - 1) * terrain.num_envs / done

@@ -176,6 +176,20 @@ def test_benchmark_writes_three_levels(trained, tmp_path):
     assert json.loads(out.read_text()) == data
 
 
+def test_benchmark_reports_progress_within_a_long_rollout(tmp_path, monkeypatch, capsys):
+    """A rollout that outlasts PROGRESS_EVERY_S says how far it has got; here every 50 steps, as the
+    shipped policy walks for the whole 2 s episode on each of the three terrains."""
+    import benchmark
+
+    monkeypatch.setattr(benchmark, "PROGRESS_EVERY_S", -1.0)
+    checkpoint = shipped_checkpoint("confined_hier")
+    assert benchmark.main([f"checkpoint={checkpoint}", "envs_per_level=1", "trials=1", "device=cpu",
+                           "termination.episode_length_s=2", f"out={tmp_path / 'b.json'}"]) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "policy step" in ln]
+    assert lines and lines[0].startswith(f"[benchmark] {checkpoint.name}: policy step 50/101, 0% of 3 trials ended, "
+                                         "at most "), lines
+
+
 def test_benchmark_collision_breakdown_adds_up():
     """Per-group means over successful trials sum to the total; failed trials stay out of them."""
     import benchmark
