@@ -26,6 +26,8 @@ from dexloco.config import ConfigError, apply_overrides, from_dict, to_dict
 
 CHECKPOINT_FORMAT = "dexloco-checkpoint-1"
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
+_UMASK = os.umask(0)  # read once, at import: umask can only be read by setting it
+os.umask(_UMASK)
 
 
 class UsageError(Exception):
@@ -104,20 +106,33 @@ def parse_int(name: str, value: str, minimum: int | None = None) -> int:
     return out
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write a file so that readers see the old one or the whole new one, never a torn one."""
+def _replace_atomically(path: Path, write: Callable[[str], None]) -> None:
+    """Write ``path`` through ``write(tmp)`` on a temporary file beside it, then rename that over
+    it: readers see the old file or the whole new one, never a torn one. The file gets the usual
+    permissions (0666 less the umask), not mkstemp's owner-only 0600, so that a lab's shared
+    logs stay readable as torch.save's would be."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+        write(tmp)
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write a file so that readers see the old one or the whole new one, never a torn one."""
+    def write(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+
+    _replace_atomically(path, write)
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:
@@ -146,16 +161,7 @@ def announce(k: int, total: int, started: float, what: str) -> None:
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _replace_atomically(path, lambda tmp: torch.save(obj, tmp))
 
 
 @dataclass

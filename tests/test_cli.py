@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -48,6 +49,10 @@ def test_train_writes_config_checkpoints_progress(trained):
     ckpt = torch.load(run_dir / "model_1.pt", weights_only=False)
     assert ckpt["infos"]["run_config"]["task"] == "confined_hier"
     assert not list(run_dir.glob(".*.tmp")), "no temporary files left behind"
+    umask = os.umask(0)
+    os.umask(umask)
+    for name in ("config.json", "model_1.pt"):  # written atomically, yet as readable as a plain open()'s
+        assert (run_dir / name).stat().st_mode & 0o777 == 0o666 & ~umask, name
 
 
 def test_resume_continues(trained, tmp_path):
