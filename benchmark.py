@@ -507,15 +507,15 @@ def main(argv: list[str]) -> int:
     actions = own.get("actions", "mean")
     if actions not in ACTIONS:
         raise UsageError(f"actions must be one of {', '.join(ACTIONS)}, got {actions!r}")
-    tasks = [t for t in own.get("task", "").split(",") if t]
-    paths = ([resolve_checkpoint(c) for c in checkpoints] if checkpoints
-             else [shipped_policy(t) for t in tasks or registry.task_names()])
-    loaded = [(path, *load_checkpoint(path)) for path in paths]  # every input checked before any work
-    for path, _, run in loaded:
-        check_task(path, run, tasks)
     levels = [lv for lv in own.get("levels", ",".join(T.LEVELS)).split(",") if lv]
     terrain = evaluation_terrain(envs_per_level, seed, own.get("terrain"), levels)
     out = output_path(own.get("out"))
+    tasks = [t for t in own.get("task", "").split(",") if t]
+    paths = ([resolve_checkpoint(c) for c in checkpoints] if checkpoints
+             else [shipped_policy(t) for t in tasks or registry.task_names()])
+    loaded = [(path, *load_checkpoint(path)) for path in paths]  # every input checked before any rollout
+    for path, _, run in loaded:
+        check_task(path, run, tasks)
     per_chunk = max(1, batch // trials)
     results = []
     for k, (path, checkpoint, run) in enumerate(loaded):

@@ -75,11 +75,6 @@ def export_onnx(runner, env, out: Path) -> None:
 def main(argv: list[str]) -> int:
     args = parse_kv(argv)
     own, env_over, _ = split_overrides(args, OWNED)
-    task = own.get("task")
-    given = own.get("checkpoint")
-    ckpt_path = resolve_checkpoint(given) if given else shipped_policy(task or "confined_hier")
-    checkpoint, run = load_checkpoint(ckpt_path)
-    check_task(ckpt_path, run, [task] if task else [])
     level = own.get("level", "hard")
     if level not in T.LEVELS:
         raise UsageError(f"level must be one of {', '.join(T.LEVELS)}, got {level!r}")
@@ -92,6 +87,11 @@ def main(argv: list[str]) -> int:
     video = own.get("video", "true").lower()
     if video not in ("true", "false"):
         raise UsageError(f"video must be true or false, got {video!r}")
+    task = own.get("task")  # the checkpoint last: a bad argument fails before the shipped one is announced
+    given = own.get("checkpoint")
+    ckpt_path = resolve_checkpoint(given) if given else shipped_policy(task or "confined_hier")
+    checkpoint, run = load_checkpoint(ckpt_path)
+    check_task(ckpt_path, run, [task] if task else [])
     cfg = eval_env_cfg(run.env, {"num_envs": num_envs, "terrain.levels": json.dumps({level: 1.0}),
                                  "terrain.seed": EVAL_SEED_OFFSET + seed, "terrain.file": "", **env_over})
     beside = ckpt_path.parent / "play" if given else Path("logs") / "play" / run.task  # pretrained/ stays as shipped
