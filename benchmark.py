@@ -67,7 +67,8 @@ from envs import terrain as T
 from envs.confined import max_episode_length, resolve_backend
 from rewards import terms
 
-OWNED = {"checkpoint", "task", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "actions", "out"}
+OWNED = {"checkpoint", "task", "envs_per_level", "levels", "trials", "seed", "terrain", "device", "batch", "actions",
+         "out"}
 ACTIONS = ("mean", "sample")
 PROGRESS_EVERY_S = 15.0  # a CPU rollout of 3000 trials takes minutes; a GPU one seconds, and stays quiet
 # Our collision count split by body group (per policy step, summed over the trial), and the
