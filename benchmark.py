@@ -515,7 +515,7 @@ def main(argv: list[str]) -> int:
     paths = ([resolve_checkpoint(c) for c in checkpoints] if checkpoints
              else [shipped_policy(t) for t in tasks or registry.task_names()])
     loaded = [(path, *load_checkpoint(path)) for path in paths]  # every input checked before any rollout
-    for path, _, run in loaded:
+    for path, _, run in loaded if checkpoints else ():  # a shipped policy is of its task by construction
         check_task(path, run, tasks)
     per_chunk = max(1, batch // trials)
     results = []

@@ -91,7 +91,8 @@ def main(argv: list[str]) -> int:
     given = own.get("checkpoint")
     ckpt_path = resolve_checkpoint(given) if given else shipped_policy(task or "confined_hier")
     checkpoint, run = load_checkpoint(ckpt_path)
-    check_task(ckpt_path, run, [task] if task else [])
+    if given:  # a shipped policy is of its task by construction
+        check_task(ckpt_path, run, [task] if task else [])
     cfg = eval_env_cfg(run.env, {"num_envs": num_envs, "terrain.levels": json.dumps({level: 1.0}),
                                  "terrain.seed": EVAL_SEED_OFFSET + seed, "terrain.file": "", **env_over})
     beside = ckpt_path.parent / "play" if given else Path("logs") / "play" / run.task  # pretrained/ stays as shipped
