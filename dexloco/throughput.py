@@ -158,6 +158,7 @@ def measure(task: str, num_envs: int, device: str, sim_steps: int, env_steps: in
         "ppo_update": ppo_update_mode(train_cfg["algorithm"]),
         "ppo_update_cuda_graph": bool(getattr(runner.alg, "graph_active", False)),
         "policy_step_cuda_graph": bool(getattr(runner.alg, "act_graph_active", False)),
+        "torch_compile_mode": train_cfg.get("torch_compile_mode"),
         "torch_threads": torch.get_num_threads(),
         "versions": versions(),
     }
@@ -234,8 +235,9 @@ def _update_label(row: dict) -> str:
     # rows from before train.ppo_update existed ran rsl-rl's own update
     mode = row.get("ppo_update", "rsl_rl")
     if mode == "cuda_graph" and not row.get("ppo_update_cuda_graph"):
-        return "cuda_graph (ran op by op)"
-    return mode
+        mode = "cuda_graph (ran op by op)"
+    compiled = row.get("torch_compile_mode")
+    return f"{mode}, torch.compile {compiled}" if compiled else mode
 
 
 def main(argv: list[str] | None = None) -> int:

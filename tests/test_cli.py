@@ -453,9 +453,18 @@ def test_throughput_benchmark_runs_on_cpu(tmp_path):
     assert abs(sum(split.values()) - 1.0) < 1e-3
     # the graphed update asked for on a CPU runs op by op (a CUDA graph needs CUDA); the table says so
     assert rows[0]["ppo_update"] == "cuda_graph" and rows[0]["ppo_update_cuda_graph"] is False
-    assert rows[0]["policy_step_cuda_graph"] is False
+    assert rows[0]["policy_step_cuda_graph"] is False and rows[0]["torch_compile_mode"] is None
     table = out.with_suffix(".md").read_text()
-    assert "| device |" in table and "cuda_graph (ran op by op)" in table
+    assert "| device |" in table and "cuda_graph (ran op by op) |" in table
+
+
+def test_throughput_table_names_a_compiled_update():
+    """rsl-rl's torch.compile of the networks is a train override; the row's label says so."""
+    from dexloco.throughput import _update_label
+
+    assert _update_label({"ppo_update": "rsl_rl", "torch_compile_mode": "default"}) == "rsl_rl, torch.compile default"
+    assert _update_label({"ppo_update": "cuda_graph", "ppo_update_cuda_graph": True}) == "cuda_graph"
+    assert _update_label({}) == "rsl_rl", "rows from before train.ppo_update ran rsl-rl's update"
 
 
 def test_graph_parity_check_runs_on_cpu(tmp_path):
