@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 from rsl_rl.algorithms import PPO
@@ -60,6 +62,24 @@ def test_checkpoints_load_both_ways() -> None:
     again.update()
     steps = {float(state["step"]) for state in again.optimizer.state.values()}
     assert steps == {3 * 12.0}  # three updates of 3 epochs x 4 minibatches: the count carried over
+
+
+def test_resumed_from_rsl_rl_s_checkpoint_the_update_still_matches() -> None:
+    """A run trained with rsl-rl's update and resumed with ours (the default since the
+    thirty-seventh session) goes on as rsl-rl's would: the learning rate the KL rule had reached
+    and Adam's moments carry over. Each loads its own copy, as torch.load gives it."""
+    kwargs = dict(learning_rate=3e-3, desired_kl=0.002)
+    trained = make_ppo("rsl_rl", **kwargs)
+    rollout(trained, seed=1)
+    trained.update()
+    saved = trained.save()
+    assert saved["optimizer_state_dict"]["param_groups"][0]["lr"] != pytest.approx(3e-3)
+    ref, ours = make_ppo("rsl_rl", **kwargs), make_ppo("eager", **kwargs)
+    ref.load(copy.deepcopy(saved), None, True)
+    ours.load(copy.deepcopy(saved), None, True)
+    gap = largest_gap(updated(ref, iterations=3), updated(ours, iterations=3))
+    assert gap["params"] < 1e-5 and gap["moments"] < 1e-7, gap
+    assert gap["losses_rel"] < 1e-4 and gap["lr_rel"] < 1e-6, gap
 
 
 def test_unsupported_settings_are_refused() -> None:
