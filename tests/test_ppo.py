@@ -22,14 +22,18 @@ VARIANTS = {
 }
 
 
+def assert_same_update(gap: dict[str, float]) -> None:
+    """Our update op by op against rsl-rl's on one CPU: the same to float rounding."""
+    assert gap["params"] < 1e-5 and gap["moments"] < 1e-7, gap
+    assert gap["losses_rel"] < 1e-4 and gap["lr_rel"] < 1e-6, gap
+
+
 @pytest.mark.parametrize("variant", list(VARIANTS))
 def test_eager_update_matches_rsl_rl(variant: str) -> None:
     kwargs = VARIANTS[variant]
     ref = updated(make_ppo("rsl_rl", **kwargs))
     ours = updated(make_ppo("eager", **kwargs))
-    gap = largest_gap(ref, ours)
-    assert gap["params"] < 1e-5 and gap["moments"] < 1e-7, gap
-    assert gap["losses_rel"] < 1e-4 and gap["lr_rel"] < 1e-6, gap
+    assert_same_update(largest_gap(ref, ours))
     moved = max((ref["params"][k] - make_ppo("rsl_rl", **kwargs).actor.state_dict()[k.removeprefix("actor.")]).abs().max()
                 for k in ref["params"] if k.startswith("actor.mlp"))
     assert moved > 1e-3  # the update did train
@@ -77,9 +81,7 @@ def test_resumed_from_rsl_rl_s_checkpoint_the_update_still_matches() -> None:
     ref, ours = make_ppo("rsl_rl", **kwargs), make_ppo("eager", **kwargs)
     ref.load(copy.deepcopy(saved), None, True)
     ours.load(copy.deepcopy(saved), None, True)
-    gap = largest_gap(updated(ref, iterations=3), updated(ours, iterations=3))
-    assert gap["params"] < 1e-5 and gap["moments"] < 1e-7, gap
-    assert gap["losses_rel"] < 1e-4 and gap["lr_rel"] < 1e-6, gap
+    assert_same_update(largest_gap(updated(ref, iterations=3), updated(ours, iterations=3)))
 
 
 def test_unsupported_settings_are_refused() -> None:
