@@ -3,8 +3,9 @@
 Success: the trunk comes within ``termination.goal_distance`` (d_g) of the global goal before
 the time limit. Collision count of a trial: the sum over its policy steps of the number of
 non-foot bodies (trunk, hips, thighs, calves) touching the terrain; reported as the mean over
-successful trials. Convergence: see :func:`convergence_steps`; spread: :func:`terrain_se`, and
-of two checkpoints' difference on the same trials: :func:`paired_difference`.
+successful trials. The per-level figures of a benchmark's trials: :func:`summarise`.
+Convergence: see :func:`convergence_steps`; spread: :func:`terrain_se`, and of two checkpoints'
+difference on the same trials: :func:`paired_difference`.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import csv
 from pathlib import Path
 
 import numpy as np
+
+from dexloco import robot
 
 APPROACHES = {"confined_e2e": "end-to-end dexterity", "confined_hier": "hierarchical dexterity",
               "confined_param": "parameterised motor skills"}
@@ -26,6 +29,54 @@ PAPER = {
     "confined_param": {"success": {"easy": 65.7, "medium": 4.0, "hard": 2.4},
                        "collisions": None, "convergence_steps": 80e6},
 }
+
+# Our collision count split by body group (per policy step, summed over the trial), and the
+# count nearest the authors' (trunk, thighs and calves, no hips): contacts that begin, so a calf
+# resting on a pyramid for a second counts once rather than 50 times.
+COLLISION_GROUPS = {"trunk": robot.part_columns((robot.TRUNK,)), "hips": robot.part_columns(robot.HIPS),
+                    "thighs": robot.part_columns(robot.THIGHS), "calves": robot.part_columns(robot.CALVES)}
+AUTHORS_COLUMNS = robot.part_columns((robot.TRUNK, *robot.THIGHS, *robot.CALVES))
+
+
+def summarise(trials: dict[str, np.ndarray], trials_per_terrain: int = 1) -> dict:
+    """Per-level figures of terrain-major per-trial arrays, with standard errors (terrain_se)."""
+    out = {}
+    terrain_of = np.arange(len(trials["level"])) // trials_per_terrain
+    for level in dict.fromkeys(trials["level"].tolist()):
+        sel = trials["level"] == level
+        ok = sel & trials["success"]
+        # every episode ends on the goal, a fall or the time limit: what is neither timed out
+        timed_out = sel & ~trials["success"] & ~trials["fell"]
+        terrain = np.unique(terrain_of[sel], return_inverse=True)[1]
+
+        def per_terrain(values: np.ndarray) -> np.ndarray:
+            return np.bincount(terrain, weights=values[sel].astype(float))
+
+        tried, won = per_terrain(np.ones(len(sel))), per_terrain(trials["success"])
+        scraped = per_terrain(trials["collisions"] * trials["success"])
+        begun = per_terrain(trials["collision_onsets"] * trials["success"])
+        out[level] = {"success_rate": float(trials["success"][sel].mean()), "trials": int(sel.sum()),
+                      "successes": int(ok.sum()),
+                      "mean_collisions": float(trials["collisions"][ok].mean()) if ok.any() else None,
+                      "mean_collisions_by_group": ({g: float(trials["collisions_by_group"][ok, k].mean())
+                                                    for k, g in enumerate(COLLISION_GROUPS)} if ok.any() else None),
+                      "mean_collision_onsets": float(trials["collision_onsets"][ok].mean()) if ok.any() else None,
+                      "mean_time_s": float(trials["time_s"][ok].mean()) if ok.any() else None,
+                      "mean_progress_m": float(trials["progress_m"][sel].mean()),
+                      "fall_rate": float(trials["fell"][sel].mean()),
+                      "timeout_rate": float(timed_out.sum() / sel.sum()),
+                      # how far the robots that ran out of time got: stuck at the first pyramids, or nearly there
+                      "mean_progress_timed_out_m": float(trials["progress_m"][timed_out].mean()) if timed_out.any() else None,
+                      "terrains": len(tried),
+                      # per-terrain sums, in terrain order: two checkpoints on the same trials can be
+                      # compared terrain by terrain (terrain_se of the paired difference)
+                      "per_terrain": {"trials": tried.astype(int).tolist(), "successes": won.astype(int).tolist(),
+                                      "falls": per_terrain(trials["fell"]).astype(int).tolist(),
+                                      "collisions": scraped.tolist(), "collision_onsets": begun.tolist()},
+                      "success_rate_se": terrain_se(won, tried),
+                      "mean_collisions_se": terrain_se(scraped, won),
+                      "mean_collision_onsets_se": terrain_se(begun, won)}
+    return out
 
 
 def convergence_steps(env_steps: np.ndarray, success: np.ndarray, window: int = 20,

@@ -197,107 +197,107 @@ def test_benchmark_reports_progress_within_a_long_rollout(tmp_path, monkeypatch,
 
 def test_benchmark_collision_breakdown_adds_up():
     """Per-group means over successful trials sum to the total; failed trials stay out of them."""
-    import benchmark
+    from dexloco import metrics, report
 
     groups = np.array([[2, 1, 3, 10], [0, 0, 0, 0], [4, 3, 1, 0]], dtype=np.float32)
     trials = {"success": np.array([True, False, True]), "fell": np.zeros(3, dtype=bool), "collisions": groups.sum(1),
               "collisions_by_group": groups, "collision_onsets": np.array([3.0, 9.0, 1.0]),
               "time_s": np.array([4.0, 0.0, 6.0]), "progress_m": np.array([3.5, 0.2, 3.5]),
               "level": np.array(["easy", "easy", "easy"])}
-    easy = benchmark.summarise(trials)["easy"]
+    easy = metrics.summarise(trials)["easy"]
     assert easy["mean_collisions_by_group"] == {"trunk": 3.0, "hips": 2.0, "thighs": 2.0, "calves": 5.0}
     assert sum(easy["mean_collisions_by_group"].values()) == easy["mean_collisions"] == 12.0
     assert easy["mean_collision_onsets"] == 2.0
-    md = benchmark.collision_breakdown([{"task": "confined_hier", "levels": {"easy": easy}}])
+    md = report.collision_breakdown([{"task": "confined_hier", "levels": {"easy": easy}}])
     assert "| hierarchical dexterity | easy | 3.0 | 2.0 | 2.0 | 5.0 | 12.0 | 2.0 ± " in md
-    assert benchmark.collision_breakdown([{"task": "confined_hier", "levels": {"easy": {"mean_collisions": 1.0}}}]) == ""
+    assert report.collision_breakdown([{"task": "confined_hier", "levels": {"easy": {"mean_collisions": 1.0}}}]) == ""
 
 
 def test_benchmark_failures_split_into_falls_and_time_outs():
     """A failed trial fell or ran out of time; the progress figure covers only the latter."""
-    import benchmark
+    from dexloco import metrics, report
 
     trials = {"success": np.array([True, False, False, False]), "fell": np.array([False, True, False, False]),
               "collisions": np.zeros(4), "collisions_by_group": np.zeros((4, 4)), "collision_onsets": np.zeros(4),
               "time_s": np.ones(4), "progress_m": np.array([3.3, 0.4, 1.0, 2.0]), "level": np.array(["hard"] * 4)}
-    hard = benchmark.summarise(trials, trials_per_terrain=2)["hard"]
+    hard = metrics.summarise(trials, trials_per_terrain=2)["hard"]
     assert (hard["fall_rate"], hard["timeout_rate"], hard["mean_progress_timed_out_m"]) == (0.25, 0.5, 1.5)
     assert hard["per_terrain"]["falls"] == [1, 0]
-    md = benchmark.failure_table([{"task": "confined_hier", "levels": {"hard": hard}}])
+    md = report.failure_table([{"task": "confined_hier", "levels": {"hard": hard}}])
     assert "| hierarchical dexterity | hard | 75.0 % | 25.0 % | 50.0 % | 1.5 |" in md
-    none_timed_out = benchmark.summarise({k: v[:2] for k, v in trials.items()}, trials_per_terrain=2)["hard"]
+    none_timed_out = metrics.summarise({k: v[:2] for k, v in trials.items()}, trials_per_terrain=2)["hard"]
     assert none_timed_out["timeout_rate"] == 0.0 and none_timed_out["mean_progress_timed_out_m"] is None
-    assert benchmark.failure_table([{"task": "confined_hier", "levels": {"hard": {"success_rate": 0.5}}}]) == ""
+    assert report.failure_table([{"task": "confined_hier", "levels": {"hard": {"success_rate": 0.5}}}]) == ""
 
 
 def test_benchmark_rows_of_several_checkpoints_stay_apart():
     """Checkpoints of one run benchmarked together: every table row and bar names its checkpoint,
     and the chart, like the tables, puts the paper's bars once, before the first of ours."""
-    import benchmark
+    from dexloco import metrics, report
 
     level = {"trials": 10, "success_rate": 0.5, "mean_collisions": 3.0, "fall_rate": 0.1, "timeout_rate": 0.4,
              "mean_progress_timed_out_m": 1.0, "mean_collision_onsets": 1.0,
-             "mean_collisions_by_group": dict.fromkeys(benchmark.COLLISION_GROUPS, 0.75)}
+             "mean_collisions_by_group": dict.fromkeys(metrics.COLLISION_GROUPS, 0.75)}
     results = [{"task": "confined_hier", "checkpoint": f"/runs/x/model_{i}.pt", "levels": {"easy": dict(level)}}
                for i in (150, 300)]
     results[1]["levels"]["easy"]["success_rate"] = 0.8
-    tables = (benchmark.markdown(results), benchmark.collision_breakdown(results), benchmark.failure_table(results))
+    tables = (report.markdown(results), report.collision_breakdown(results), report.failure_table(results))
     for md in tables:
         assert "model_150.pt" in md and "model_300.pt" in md, md
-    assert "| hierarchical dexterity (model_300.pt) | easy | 20.0 % |" in benchmark.failure_table(results)
-    levels, series = benchmark.chart_series(results)
+    assert "| hierarchical dexterity (model_300.pt) | easy | 20.0 % |" in report.failure_table(results)
+    levels, series = report.chart_series(results)
     assert levels == ["easy"]
     assert [label for label, _ in series] == ["hierarchical dexterity (paper)",
                                               "hierarchical dexterity (ours, model_150.pt)",
                                               "hierarchical dexterity (ours, model_300.pt)"]
-    assert series[0][1] == [benchmark.PAPER["confined_hier"]["success"]["easy"]]
+    assert series[0][1] == [metrics.PAPER["confined_hier"]["success"]["easy"]]
     assert [values for _, values in series[1:]] == [[50.0], [80.0]]
 
 
 def test_benchmark_names_same_named_checkpoints_of_several_runs_by_their_folders():
     """model_799.pt of three seeds' runs: each name grows by folders until it is its own, while a
     file name no other checkpoint shares stays short; the same checkpoint twice keeps one name."""
-    import benchmark
+    from dexloco import report
 
     paths = ["/tmp/s1/confined_hier/run_a/model_799.pt", "/tmp/s2/confined_hier/run_a/model_799.pt",
              "/tmp/s3/confined_hier/run_b/model_799.pt", "/tmp/s3/confined_hier/run_b/model_750.pt",
              "/tmp/s3/confined_hier/run_b/model_750.pt"]
-    names = benchmark.checkpoint_names([{"checkpoint": p} for p in paths])
+    names = report.checkpoint_names([{"checkpoint": p} for p in paths])
     assert names == ["s1/confined_hier/run_a/model_799.pt", "s2/confined_hier/run_a/model_799.pt",
                      "run_b/model_799.pt", "model_750.pt", "model_750.pt"]
-    assert benchmark.checkpoint_names([{"checkpoint": "model_1.pt"}, {}]) == ["model_1.pt", ""]
+    assert report.checkpoint_names([{"checkpoint": "model_1.pt"}, {}]) == ["model_1.pt", ""]
 
 
 def test_benchmark_chart_gives_every_series_its_own_colour():
     """15 checkpoints of one run beside the paper's bars: the default cycle would repeat after 10."""
-    import benchmark
+    from dexloco import report
 
     for n in (1, 10, 11, 16, 20, 21, 40):
-        colors = benchmark.series_colors(n)
+        colors = report.series_colors(n)
         assert len(colors) == n and len(set(colors)) == n, n
 
 
 def test_benchmark_standard_errors_resample_whole_terrains():
     """Trials of one terrain are correlated: the spread is that of 10 terrains, not 100 trials."""
-    import benchmark
+    from dexloco import metrics, report
 
     won = np.repeat(np.arange(10) < 5, 10)  # 10 terrains x 10 trials, each terrain all or nothing
     n = len(won)
     trials = {"success": won, "fell": np.zeros(n, dtype=bool), "collisions": np.full(n, 7.0), "collisions_by_group": np.zeros((n, 4)),
               "collision_onsets": np.where(np.arange(n) < 10, 1.0, 3.0), "time_s": np.ones(n),
               "progress_m": np.ones(n), "level": np.array(["hard"] * n)}
-    hard = benchmark.summarise(trials, trials_per_terrain=10)["hard"]
+    hard = metrics.summarise(trials, trials_per_terrain=10)["hard"]
     assert hard["terrains"] == 10 and hard["success_rate"] == 0.5
     assert hard["per_terrain"]["successes"] == [10] * 5 + [0] * 5 and hard["per_terrain"]["trials"] == [10] * 10
     assert hard["per_terrain"]["collisions"] == [70.0] * 5 + [0.0] * 5
     assert 0.12 < hard["success_rate_se"] < 0.2  # sqrt(0.25 / 10) = 0.16; as 100 iid trials it would be 0.05
     assert hard["mean_collisions_se"] == 0.0  # every success scraped the same
     assert hard["mean_collision_onsets_se"] > 0.0
-    as_if_independent = benchmark.summarise(trials)["hard"]
+    as_if_independent = metrics.summarise(trials)["hard"]
     assert as_if_independent["success_rate_se"] < 0.07
-    md = benchmark.markdown([{"task": "confined_hier", "checkpoint": "m.pt", "levels": {"hard": hard}}])
+    md = report.markdown([{"task": "confined_hier", "checkpoint": "m.pt", "levels": {"hard": hard}}])
     assert f"| 50.0 ± {100 * hard['success_rate_se']:.1f} % |" in md and "| 7.0 ± 0.0 |" in md
-    one = benchmark.summarise({k: v[:10] for k, v in trials.items()}, trials_per_terrain=10)["hard"]
+    one = metrics.summarise({k: v[:10] for k, v in trials.items()}, trials_per_terrain=10)["hard"]
     assert one["success_rate_se"] is None, "one terrain has no spread to resample"
 
 
@@ -305,8 +305,9 @@ def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
     """A checkpoint one success better on every terrain is better by exactly that: pairing terrains
     removes their spread, which the unpaired standard error keeps."""
     import benchmark
+    from dexloco import report
     from dexloco.cli import UsageError
-    from dexloco.metrics import paired_difference, terrain_se
+    from dexloco.metrics import paired_difference, summarise, terrain_se
 
     def result(name: str, wins_per_terrain: list[int], scrape: float) -> dict:
         won = np.concatenate([np.arange(10) < w for w in wins_per_terrain])
@@ -316,10 +317,10 @@ def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
                   "progress_m": np.ones(n), "level": np.array(["hard"] * n)}
         return {"task": "confined_hier", "checkpoint": f"run/{name}", "env_overrides": {}, "envs_per_level": 10,
                 "trials_per_terrain": 10, "seed": 0, "terrain": "eval seed 1000000",
-                "levels": benchmark.summarise(trials, trials_per_terrain=10)}
+                "levels": summarise(trials, trials_per_terrain=10)}
 
     base, new = result("a.pt", list(range(10)), 2.0), result("b.pt", list(range(1, 11)), 3.0)
-    md = benchmark.comparison([base, new])
+    md = report.comparison([base, new])
     assert "| a.pt | hard | 45.0 % | 2.0 | 1.0 |" in md
     assert "| b.pt | hard | 55.0 % (+10.0 ± 0.0) | 3.0 (+1.0 ± 0.0) | 1.0 (+0.0 ± 0.0) |" in md
     per = [np.asarray(new["levels"]["hard"]["per_terrain"][k], float) for k in ("successes", "trials")]
@@ -334,10 +335,10 @@ def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
     with pytest.raises(UsageError, match="compare: cannot read /nonexistent/a.json"):
         benchmark.main([f"compare=/nonexistent/a.json,{tmp_path / 'b.json'}"])
     with pytest.raises(UsageError, match="needs a base and at least one result"):
-        benchmark.comparison([base])
+        report.comparison([base])
     old = dict(new, levels={"hard": {k: v for k, v in new["levels"]["hard"].items() if k != "per_terrain"}})
     with pytest.raises(UsageError, match="holds no per-terrain sums for hard"):
-        benchmark.comparison([base, old])
+        report.comparison([base, old])
 
 
 @pytest.mark.parametrize("script,args,message", [
