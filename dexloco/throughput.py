@@ -8,9 +8,9 @@ observations, rewards, planner, resets), (3) rsl-rl's ``OnPolicyRunner.learn`` (
 update), the planner's share of the env step, and (in a separate pass) the shares of a training
 iteration spent in env steps, PPO updates and the rest. Timings synchronise the device only
 around each timed block. Prints a table and writes JSON rows with the device name and versions.
-GPU memory is read per size, but a size measured after a larger one in the same process reads
-high (not all of the larger size's allocations are released by then): for memory figures,
-one size per process.
+GPU memory is read per size, but a size measured after another in the same process can read
+high (8192 envs after 16384: 4.66 GB against 2.25 GB alone; not all of the first size's
+allocations were released by then): for memory figures, one size per process.
 
     python -m dexloco.throughput --graph-parity 512 --out results/graph_parity.json
 
