@@ -8,9 +8,9 @@ observations, rewards, planner, resets), (3) rsl-rl's ``OnPolicyRunner.learn`` (
 update), the planner's share of the env step, and (in a separate pass) the shares of a training
 iteration spent in env steps, PPO updates and the rest. Timings synchronise the device only
 around each timed block. Prints a table and writes JSON rows with the device name and versions.
-GPU memory is read per size, but a size measured after another in the same process can read
-high (8192 envs after 16384: 4.66 GB against 2.25 GB alone; not all of the first size's
-allocations were released by then): for memory figures, one size per process.
+Each of several sizes is measured in a process of its own: a process that has measured one size
+still holds some of its allocations, which the next size's memory figure would count (8192 envs
+after 1024 and 4096 read 2.59 GB, after 16384 4.66 GB, against 2.25 GB alone).
 
     python -m dexloco.throughput --graph-parity 512 --out results/graph_parity.json
 
@@ -21,9 +21,10 @@ checks instead that the env step replayed as a CUDA graph computes what eager st
 from __future__ import annotations
 
 import argparse
-import gc
 import json
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -243,6 +244,20 @@ def _update_label(row: dict) -> str:
     return f"{mode}, torch.compile {compiled}" if compiled else mode
 
 
+def _measure_in_own_process(args: argparse.Namespace, num_envs: int) -> dict:
+    """``measure`` of one size in a child process with the same options, its row read back."""
+    with tempfile.TemporaryDirectory() as tmp:
+        row_file = Path(tmp) / "row.json"
+        cmd = [sys.executable, "-m", "dexloco.throughput", "--task", args.task, "--num-envs", str(num_envs),
+               "--device", args.device, "--sim-steps", str(args.sim_steps), "--env-steps", str(args.env_steps),
+               "--train-iterations", str(args.train_iterations), "--out", str(row_file), *args.overrides]
+        done = subprocess.run(cmd, stdout=subprocess.DEVNULL)  # its progress goes to stderr; the table is ours
+        if done.returncode != 0:
+            raise SystemExit(f"error: measuring {num_envs} envs failed (exit {done.returncode}); "
+                             "the sizes before it are kept")
+        return json.loads(row_file.read_text())[0]
+
+
 def main(argv: list[str] | None = None) -> int:
     from dexloco.cli import announce, atomic_write_json, print_rows, write_rows
 
@@ -267,6 +282,14 @@ def main(argv: list[str] | None = None) -> int:
         if not sep:
             parser.error(f"overrides are key=value, got {word!r}")
         (train_over if key.startswith("train.") else env_over)[key.removeprefix("train.")] = value
+    from dexloco import registry
+    from dexloco.config import ConfigError
+
+    try:  # here, once, rather than in every size's process after the ones before it have run
+        registry.make_env_cfg(args.task, env_over)
+        registry.make_train_cfg(args.task, train_over)
+    except (ConfigError, registry.UnknownTaskError) as exc:
+        parser.error(str(exc).strip("'\""))
     out = Path(args.out) if args.out else None
     if args.graph_parity is not None:
         if args.graph_parity < 1:
@@ -281,10 +304,12 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     for k, n in enumerate(args.num_envs):
         announce(k, len(args.num_envs), start, f"{n} envs on {args.device}")
-        rows.append(measure(args.task, n, args.device, args.sim_steps, args.env_steps, args.train_iterations,
-                            train_overrides=train_over, env_overrides=env_over))
-        print(markdown(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
-        gc.collect()
+        if len(args.num_envs) == 1:
+            rows.append(measure(args.task, n, args.device, args.sim_steps, args.env_steps, args.train_iterations,
+                                train_overrides=train_over, env_overrides=env_over))
+            print(markdown(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
+        else:  # the child prints its row
+            rows.append(_measure_in_own_process(args, n))
         if out:  # after every size, so that a run cut short keeps what it measured
             write_rows(out, earlier + rows, markdown)
     print_rows(out, rows, markdown)

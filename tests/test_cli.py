@@ -437,14 +437,25 @@ def test_convergence_skips_each_runs_warmup(tmp_path):
 
 
 def test_throughput_benchmark_runs_on_cpu(tmp_path):
+    """Two sizes, each measured in a process of its own with the options given (the memory a
+    process has held for one size must not count towards the next)."""
     out = tmp_path / "throughput.json"
-    res = subprocess.run([sys.executable, "-m", "dexloco.throughput", "--num-envs", "4", "--sim-steps", "2",
+    res = subprocess.run([sys.executable, "-m", "dexloco.throughput", "--num-envs", "4", "6", "--sim-steps", "2",
                           "--env-steps", "2", "--train-iterations", "1", "--device", "cpu", "--out", str(out),
                           "train.num_steps_per_env=4", "train.ppo_update=cuda_graph"], capture_output=True, text=True,
                          timeout=600, cwd=ROOT)
     assert res.returncode == 0, res.stderr[-2000:]
     rows = json.loads(out.read_text())
-    assert len(rows) == 1 and rows[0]["num_envs"] == 4 and rows[0]["backend"] == "mujoco"
+    assert [r["num_envs"] for r in rows] == [4, 6] and all(r["backend"] == "mujoco" for r in rows)
+    assert rows[1]["train_overrides"] == rows[0]["train_overrides"]
+    assert res.stderr.count("[1/1] ") == 2, "each size in a child process of its own"
+    printed = [ln for ln in res.stdout.splitlines() if ln.startswith("| ") and ("| 4 |" in ln or "| 6 |" in ln)]
+    assert len(printed) == 2, "one table, the parent's, with both rows"
+    bad = subprocess.run([sys.executable, "-m", "dexloco.throughput", "--num-envs", "4", "6", "--device", "cpu",
+                          "--out", str(tmp_path / "bad.json"), "sim.nconmx=3"], capture_output=True, text=True,
+                         timeout=600, cwd=ROOT)
+    assert bad.returncode == 2 and "error: unknown config key 'sim.nconmx'" in bad.stderr, bad.stderr[-2000:]
+    assert "Traceback" not in bad.stderr and not (tmp_path / "bad.json").exists(), "refused before any size ran"
     for key in ("device", "sim_steps_per_s", "env_steps_per_s", "train_steps_per_s", "gpu_mem_gb", "versions"):
         assert key in rows[0]
     assert rows[0]["train_overrides"] == {"num_steps_per_env": "4", "ppo_update": "cuda_graph"}
