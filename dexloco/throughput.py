@@ -43,7 +43,8 @@ def gpu_mem_gb(device: torch.device) -> float | None:
     peak since the last ``reset_peak_memory_stats``; None off CUDA.
 
     Both figures are per allocator, so sizes measured one after another in a process do not
-    see each other's cached blocks (the device's used-memory delta did, and went negative).
+    see each other's cached blocks (the device's used-memory delta did, and went negative); they
+    do see what an earlier size left allocated, which is why ``main`` gives each size a process.
     """
     if device.type != "cuda":
         return None
