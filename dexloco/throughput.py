@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         registry.make_env_cfg(args.task, env_over)
         registry.make_train_cfg(args.task, train_over)
     except (ConfigError, registry.UnknownTaskError) as exc:
-        parser.error(str(exc).strip("'\""))
+        parser.error(str(exc))
     out = Path(args.out) if args.out else None
     if args.graph_parity is not None:
         if args.graph_parity < 1:
