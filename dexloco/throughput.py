@@ -260,7 +260,8 @@ def _measure_in_own_process(args: argparse.Namespace, num_envs: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import announce, atomic_write_json, print_rows, write_rows
+    from dexloco.cli import (UsageError, announce, atomic_write_json, parse_kv, print_rows, split_overrides,
+                             write_rows)
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.throughput", description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="confined_hier")
@@ -277,19 +278,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if min(args.num_envs) < 1 or min(args.sim_steps, args.env_steps, args.train_iterations) < 1:
         parser.error("sizes and step counts must be positive")
-    env_over, train_over = {}, {}
-    for word in args.overrides:
-        key, sep, value = word.partition("=")
-        if not sep:
-            parser.error(f"overrides are key=value, got {word!r}")
-        (train_over if key.startswith("train.") else env_over)[key.removeprefix("train.")] = value
     from dexloco import registry
     from dexloco.config import ConfigError
 
     try:  # here, once, rather than in every size's process after the ones before it have run
+        _, env_over, train_over = split_overrides(parse_kv(args.overrides), owned=set())
         registry.make_env_cfg(args.task, env_over)
         registry.make_train_cfg(args.task, train_over)
-    except (ConfigError, registry.UnknownTaskError) as exc:
+    except (UsageError, ConfigError, registry.UnknownTaskError) as exc:
         parser.error(str(exc))
     out = Path(args.out) if args.out else None
     if args.graph_parity is not None:

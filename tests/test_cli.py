@@ -456,6 +456,10 @@ def test_throughput_benchmark_runs_on_cpu(tmp_path):
                          timeout=600, cwd=ROOT)
     assert bad.returncode == 2 and "error: unknown config key 'sim.nconmx'" in bad.stderr, bad.stderr[-2000:]
     assert "Traceback" not in bad.stderr and not (tmp_path / "bad.json").exists(), "refused before any size ran"
+    twice = subprocess.run([sys.executable, "-m", "dexloco.throughput", "--num-envs", "4", "--device", "cpu",
+                            "train.num_steps_per_env=4", "train.num_steps_per_env=8"], capture_output=True, text=True,
+                           timeout=600, cwd=ROOT)
+    assert twice.returncode == 2 and "error: argument 'train.num_steps_per_env' given twice" in twice.stderr
     for key in ("device", "sim_steps_per_s", "env_steps_per_s", "train_steps_per_s", "gpu_mem_gb", "versions"):
         assert key in rows[0]
     assert rows[0]["train_overrides"] == {"num_steps_per_env": "4", "ppo_update": "cuda_graph"}
