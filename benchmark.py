@@ -48,6 +48,7 @@ chart and comparison dexloco/report.py's.
 
 from __future__ import annotations
 
+import gc
 import math
 import shlex
 import sys
@@ -228,6 +229,9 @@ def main(argv: list[str]) -> int:
             chunk = terrain.subset(range(c0, min(terrain.num_envs, c0 + per_chunk)))
             parts.append(run_trials(run.task, run, checkpoint, chunk, trials, device, seed, env_over,
                                     sample=actions == "sample", label=Path(path).name))
+            # on CUDA the env just used and its graphed step refer to each other, a cycle only the
+            # cycle collector frees, and seldom in a process this size: free it before the next is built
+            gc.collect()
             done = min(terrain.num_envs, c0 + per_chunk)
             elapsed = time.perf_counter() - start
             eta = elapsed / done * (terrain.num_envs - done) + elapsed * (len(loaded) - k - 1) * terrain.num_envs / done

@@ -195,6 +195,35 @@ def test_benchmark_reports_progress_within_a_long_rollout(tmp_path, monkeypatch,
                                          "at most "), lines
 
 
+def test_benchmark_frees_each_env_before_building_the_next(tmp_path, monkeypatch):
+    """An env can sit in reference cycles (on CUDA its graphed step and it refer to each other; in
+    training its managers hook into it), which only the cycle collector frees; left to itself, it
+    may keep a used env's memory (GBs on a GPU) while the next is built."""
+    import gc
+    import weakref
+
+    import benchmark
+    from envs.confined import ConfinedEnv
+
+    built, init = [], ConfinedEnv.__init__
+
+    def tracked(self, *args, **kwargs):
+        assert all(ref() is None for ref in built), "an env of an earlier chunk is still alive"
+        built.append(weakref.ref(self))
+        init(self, *args, **kwargs)
+        self._graphed_stand_in = self  # the cycle a CUDA env has, on this CPU
+
+    monkeypatch.setattr(ConfinedEnv, "__init__", tracked)
+    gc.disable()  # as in a large process, where full collections are rare
+    try:
+        assert benchmark.main([f"checkpoint={shipped_checkpoint('confined_hier')}", "envs_per_level=1", "trials=2",
+                               "batch=2", "levels=easy,hard", "device=cpu", "termination.episode_length_s=0.2",
+                               f"out={tmp_path / 'b.json'}"]) == 0
+    finally:
+        gc.enable()
+    assert len(built) == 2, "one env per chunk of one terrain"
+
+
 def test_benchmark_collision_breakdown_adds_up():
     """Per-group means over successful trials sum to the total; failed trials stay out of them."""
     from dexloco import metrics, report
