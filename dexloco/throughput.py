@@ -10,7 +10,9 @@ iteration spent in env steps, PPO updates and the rest. Timings synchronise the 
 around each timed block. Prints a table and writes JSON rows with the device name and versions.
 Each of several sizes is measured in a process of its own: a process that has measured one size
 still holds some of its allocations, which the next size's memory figure would count (8192 envs
-after 1024 and 4096 read 2.59 GB, after 16384 4.66 GB, against 2.25 GB alone).
+after 1024 and 4096 read 2.59 GB, after 16384 4.66 GB, against 2.25 GB alone): the env until the
+cycle collector frees it (our reading), and torch's cuBLAS workspaces of the runner's streams for
+good (measured; docs/performance.md, sixty-fifth session).
 
     python -m dexloco.throughput --graph-parity 512 --out results/graph_parity.json
 
