@@ -109,7 +109,6 @@ if variant == "gc_effect":
     sys.exit(0)
 run_once(); mem("after 1st")
 live_report()
-if not variant.endswith("twice"):
-    clear()
 if variant.endswith("twice"):
-    run_once(); mem("after 2nd"); live_report(); clear()
+    run_once(); mem("after 2nd"); live_report()
+clear()
