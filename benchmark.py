@@ -229,8 +229,9 @@ def main(argv: list[str]) -> int:
             chunk = terrain.subset(range(c0, min(terrain.num_envs, c0 + per_chunk)))
             parts.append(run_trials(run.task, run, checkpoint, chunk, trials, device, seed, env_over,
                                     sample=actions == "sample", label=Path(path).name))
-            # on CUDA the env just used and its graphed step refer to each other, a cycle only the
-            # cycle collector frees, and seldom in a process this size: free it before the next is built
+            # the env's own back-references are weak (dexloco.weak_refs), but one cycle through it
+            # (a policy's, a user's hook) would keep its memory until a rare full collection:
+            # collect before the next env is built
             gc.collect()
             done = min(terrain.num_envs, c0 + per_chunk)
             elapsed = time.perf_counter() - start

@@ -22,9 +22,12 @@ from __future__ import annotations
 
 import inspect
 import sys
+import weakref
 from collections.abc import Callable, Iterable
 
 import torch
+
+from dexloco.weak_refs import weak_method
 
 _OWN_PACKAGES = ("envs.", "dexloco.", "planners.", "rewards.")
 
@@ -44,6 +47,11 @@ def tensor_slots(roots: Iterable[object]) -> Slots:
         seen.add(id(obj))
         if inspect.ismethod(obj):
             stack.append(obj.__self__)
+            continue
+        if isinstance(obj, weakref.ref):  # a weakly held hook (dexloco.weak_refs.WeakHooks)
+            target = obj()
+            if target is not None:
+                stack.append(target)
             continue
         if isinstance(obj, (list, tuple)):
             stack.extend(obj)
@@ -113,6 +121,22 @@ def write_back(before: Slots, roots: Iterable[object]) -> int:
     return len(copies)
 
 
+# (owner, key, tensor) as the graph keeps it: the tensor strongly (the graph replays into its
+# memory), the owner through a callable that returns it or None once it is gone
+HeldSlot = tuple[Callable[[], object], object, torch.Tensor]
+
+
+def held_slots(slots: Slots) -> list[HeldSlot]:
+    """``slots`` with each object owner held weakly: owners are the env and its managers, which
+    hold the env, so strong references from the env's own graph would make a cycle. Dict owners
+    are plain containers of state and are held as they are."""
+    held = []
+    for owner, key, tensor in slots.values():
+        ref = (lambda d=owner: d) if isinstance(owner, dict) else weakref.ref(owner)
+        held.append((ref, key, tensor))
+    return held
+
+
 def capturing(graph: "torch.cuda.CUDAGraph", device: torch.device):
     """Capture into ``graph`` on the current stream (the one torch and Warp share, see
     :class:`dexloco.sim.BatchedSim`), in the thread-local mode Warp's external capture assumes."""
@@ -133,13 +157,22 @@ class GraphedStep:
     """
 
     def __init__(self, env, eager_step: Callable, warmup: int = 3) -> None:
-        self.env = env
-        self.eager_step = eager_step
+        # the env holds this step: references back to it are weak, or neither would be freed
+        # before a run of the cycle collector (dexloco.weak_refs)
+        self._env = weakref.ref(env)
+        self.eager_step = weak_method(eager_step) if inspect.ismethod(eager_step) else eager_step
         self.warmup = warmup
         self.calls = 0
         self.graph: torch.cuda.CUDAGraph | None = None
         self.failed: str | None = None
-        self._slots: list[tuple[object, object, torch.Tensor]] = []
+        self._slots: list[HeldSlot] = []
+
+    @property
+    def env(self):
+        env = self._env()
+        if env is None:
+            raise ReferenceError("the env of this graphed step was freed")
+        return env
 
     def __call__(self, actions: torch.Tensor):
         self.calls += 1
@@ -184,7 +217,7 @@ class GraphedStep:
         env.common_step_counter = counter  # the capture only recorded the step; the replay runs it
         self.graph = graph
         self._static = (obs, rewards, dones, time_outs, log, names)
-        self._slots = list(before.values())
+        self._slots = held_slots(before)
         return True
 
     @property
@@ -201,7 +234,10 @@ class GraphedStep:
 
     def check(self) -> None:
         """Raise if a state slot was rebound since the capture (the graph would not see it)."""
-        for owner, key, tensor in self._slots:
+        for ref, key, tensor in self._slots:
+            owner = ref()
+            if owner is None:  # a manager dropped since the capture; the graph keeps its tensors
+                continue
             held = owner[key] if isinstance(owner, dict) else getattr(owner, key)
             if held is not tensor:
                 raise RuntimeError(f"{_slot_name(owner, key)} was replaced between graph replays of the env step; "

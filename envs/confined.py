@@ -15,7 +15,6 @@ masked writes, so a step never waits on the host.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 
 import torch
 from rsl_rl.env import VecEnv
@@ -25,6 +24,7 @@ from dexloco import robot
 from dexloco.cuda_graph import GraphedStep
 from dexloco.rotations import euler_from_quat, quat_from_euler, quat_rotate_inverse
 from dexloco.sim import PoolSizes, torch_device
+from dexloco.weak_refs import WeakHooks
 from envs import terrain as T
 from envs.commands import Commands
 from envs.observations import ObservationBuilder, scan_points
@@ -121,8 +121,10 @@ class ConfinedEnv(VecEnv):
         self.observation_builder = ObservationBuilder(cfg.observations, self.command_manager.num_commands, self.device)
         self.reward_manager = RewardManager(cfg.rewards, self.num_envs, self.dt, self.device)
         self.scan_local = scan_points(cfg.observations).to(self.device)
-        self.reset_hooks: list[Callable[[ConfinedEnv, torch.Tensor], None]] = []
-        self.step_hooks: list[Callable[[ConfinedEnv, dict], None]] = []
+        # hook(env, mask) after a reset and hook(env, extras) after a step; the managers' methods,
+        # held weakly so that env and wrapper do not keep each other alive (dexloco.weak_refs)
+        self.reset_hooks = WeakHooks()
+        self.step_hooks = WeakHooks()
 
         n, dev = self.num_envs, self.device
         self.default_joint_pos = torch.tensor(robot.STANDING_POSE, dtype=torch.float32, device=dev)

@@ -196,8 +196,8 @@ def test_benchmark_reports_progress_within_a_long_rollout(tmp_path, monkeypatch,
 
 
 def test_benchmark_frees_each_env_before_building_the_next(tmp_path, monkeypatch):
-    """An env can sit in reference cycles (on CUDA its graphed step and it refer to each other; in
-    training its managers hook into it), which only the cycle collector frees; left to itself, it
+    """An env in a reference cycle (its own links back are weak, tests/test_weak_refs.py; a hook or
+    object of someone else's may not be) is freed only by the cycle collector; left to itself, it
     may keep a used env's memory (GBs on a GPU) while the next is built."""
     import gc
     import weakref

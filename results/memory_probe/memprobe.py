@@ -5,11 +5,11 @@
 Variants: env (the task on hard terrain, 6 steps), env_runner (and rsl-rl's OnPolicyRunner, 2
 iterations), nograph (the env step not graphed), eagerppo (the update not graphed), measure
 (dexloco.throughput.measure), ..._twice (the same again in the process), gc_effect (readings
-before and after a gc.collect(); written for a call that did not come, not run). Each reading
-runs the cycle collector first unless it says otherwise; the report lists what is still alive:
-envs (weak references), Warp arrays, graphs, streams, CUDA tensors, and torch's allocator
-snapshot by the frames that allocated each live block. Output of the sixty-fifth session on an
-H100: h100_4096_envs.log (docs/performance.md).
+before and after a gc.collect(), the collector otherwise off; gc_effect_env without the runner).
+Each reading runs the cycle collector first unless it says otherwise; the report lists what is
+still alive: envs (weak references), Warp arrays, graphs, streams, CUDA tensors, and torch's
+allocator snapshot by the frames that allocated each live block. Output of the sixty-fifth
+session on an H100: h100_4096_envs.log (docs/performance.md).
 """
 import collections, gc, json, sys, weakref
 import torch
@@ -52,7 +52,7 @@ def run_once():
     env = registry.make_env("confined_hier", n, dev, overrides=over)
     for _ in range(6):
         env.step(torch.zeros(n, 12, device=dev))
-    if "runner" in variant or variant == "gc_effect":
+    if "runner" in variant or variant in ("gc_effect", "gc_effect_twice"):
         ppo = "eager" if "eagerppo" in variant else "cuda_graph"
         runner = OnPolicyRunner(env, registry.make_train_cfg("confined_hier", {"ppo_update": ppo}), log_dir=None, device=dev)
         runner.learn(2)
@@ -102,9 +102,12 @@ def clear():
         torch.cuda.empty_cache(); mem("after empty_cache")
 
 mem("start")
-if variant == "gc_effect":
+if variant.startswith("gc_effect"):
+    gc.disable()  # as in a large process, where full collections are rare
     for k in (1, 2):
-        run_once(); mem(f"run {k}, before gc", collect=False); mem(f"run {k}, after gc")
+        run_once()
+        print(f"ALIVE {variant} run {k}, before gc: {[r() is not None for r in refs]}")
+        mem(f"run {k}, before gc", collect=False); mem(f"run {k}, after gc")
     clear()
     sys.exit(0)
 run_once(); mem("after 1st")
