@@ -2,7 +2,9 @@
 
 Each wraps a :class:`~envs.confined.ConfinedEnv` (or another wrapper), registers a reset hook
 with the innermost env and a step hook that adds its state to ``extras["log"]``. Attribute
-reads and writes pass through to the wrapped env, so rsl-rl sees one ``VecEnv``.
+reads and writes pass through to the wrapped env, so rsl-rl sees one ``VecEnv``. The env holds
+the hooks weakly (:class:`dexloco.weak_refs.WeakHooks`): keep the outermost wrapper, the one
+``registry.make_env`` returns; a wrapper dropped stops acting on the env.
 """
 
 from __future__ import annotations

@@ -30,6 +30,24 @@ from rsl_rl.modules import GaussianDistribution
 from rsl_rl.utils import CudaGraphCallable
 from tensordict import TensorDict
 
+from dexloco.weak_refs import weak_method
+
+
+# One capture stream per device for the process, where rsl-rl's CudaGraphCallable makes one each:
+# torch keeps a cuBLAS workspace per stream until the process ends, so each runner built and
+# dropped in a process left its graphs' workspaces allocated (≈ 0.1 GB, docs/performance.md).
+# Sharing is safe here: every graph is replayed on the env's stream, one after another.
+_CAPTURE_STREAMS: dict[int, torch.cuda.Stream] = {}
+
+
+def _graph_callable(method, device: str | torch.device) -> CudaGraphCallable:
+    """rsl-rl's :class:`CudaGraphCallable` of one of this algorithm's methods, capturing on the
+    device's shared stream. The method is held weakly: the algorithm holds the graph, and a cycle
+    would keep both (and the rollout storage) until the cycle collector ran."""
+    graph = CudaGraphCallable(weak_method(method), str(device))
+    graph._stream = _CAPTURE_STREAMS.setdefault(graph._stream.device_index, graph._stream)
+    return graph
+
 
 def _first_line(err: BaseException) -> str:
     return f"{type(err).__name__}: {err}".splitlines()[0]
@@ -159,7 +177,7 @@ class DevicePPO(PPO):
         if not self.graph_policy_step or self._act_failed is not None:
             return super().act(obs)
         if self._act_graph is None:
-            self._act_graph = CudaGraphCallable(self._policy_step, self.device)
+            self._act_graph = _graph_callable(self._policy_step, self.device)
         out, self._act_failed = _replay(self._act_graph, obs, "the policy step", self.device)
         if out is None:
             self._act_graph = None
@@ -253,7 +271,7 @@ class DevicePPO(PPO):
             t.data_ptr() for t in self._data.values() if isinstance(t, torch.Tensor)) + tuple(
             t.data_ptr() for t in self._data["old_params"])
         if self._graph is None or inputs != self._graph_inputs:
-            self._graph = CudaGraphCallable(self._minibatch, self.device)
+            self._graph = _graph_callable(self._minibatch, self.device)
             self._graph_inputs = inputs
         graph = self._graph
 

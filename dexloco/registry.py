@@ -10,12 +10,17 @@ Overrides are dotted keys checked against the dataclass types (``dexloco.config`
 from __future__ import annotations
 
 import difflib
+import gc
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 from dexloco.config import apply_overrides
+# at import, not in make_env: the first import of tensordict leaves a cycle through the importing
+# frames (torch.fx.wrap keeps its own frame), which held make_env's frame and so the first env of
+# a process until a full collection (docs/performance.md, sixty-sixth session)
+from dexloco.managers import wrap_managers
 
 
 class UnknownTaskError(KeyError):
@@ -81,12 +86,16 @@ def make_env(task: str, num_envs: int | None = None, device: str = "cpu", overri
         cfg: a ready config (e.g. one loaded next to a checkpoint) instead of the task's default.
         terrain: explicit terrains instead of generated ones.
     """
-    from dexloco.managers import wrap_managers
-
     spec = get(task)
     all_overrides = {**(overrides or {}), **kw}
     if num_envs is not None:
         all_overrides["num_envs"] = num_envs
     env_cfg = apply_overrides(cfg if cfg is not None else spec.env_cfg(), all_overrides)
-    env = spec.env_class(env_cfg, device=device, terrain=terrain)
-    return wrap_managers(env, env_cfg)
+    env = wrap_managers(spec.env_class(env_cfg, device=device, terrain=terrain), env_cfg)
+    # building can leave garbage cycles that hold the frames it ran in, the env's __init__ among
+    # them: Warp's code generator keeps the tracebacks of errors it handles while compiling
+    # kernels. Left to a rare full collection, they kept the env alive past its last reference.
+    # They are young: collecting the young generations is enough, and takes microseconds where a
+    # full collection takes 0.3 s.
+    gc.collect(1)
+    return env

@@ -8,11 +8,12 @@ observations, rewards, planner, resets), (3) rsl-rl's ``OnPolicyRunner.learn`` (
 update), the planner's share of the env step, and (in a separate pass) the shares of a training
 iteration spent in env steps, PPO updates and the rest. Timings synchronise the device only
 around each timed block. Prints a table and writes JSON rows with the device name and versions.
-Each of several sizes is measured in a process of its own: a process that has measured one size
-still holds some of its allocations, which the next size's memory figure would count (8192 envs
-after 1024 and 4096 read 2.59 GB, after 16384 4.66 GB, against 2.25 GB alone): the env until the
-cycle collector frees it (our reading), and torch's cuBLAS workspaces of the runner's streams for
-good (measured; docs/performance.md, sixty-fifth session).
+Each of several sizes is measured in a process of its own, so that no size's memory figure
+counts what an earlier one left: 8192 envs after 1024 and 4096 once read 2.59 GB, after 16384
+4.66 GB, against 2.25 GB alone. The causes were reference cycles that kept each env until a full
+collection, and a cuBLAS workspace for each stream of each runner; both are gone: 8192 after
+16384 in one process now reads 2.21 GB on an H200, within the 2.17–2.25 GB it reads alone
+(docs/performance.md, sixty-sixth session), but torch still keeps one workspace (0.1 GB).
 
     python -m dexloco.throughput --graph-parity 512 --out results/graph_parity.json
 

@@ -128,6 +128,31 @@ def cuda_report() -> dict:
             "learning_rates": [s["Optimizer/learning_rate"] for _, s in ref["history"]]}
 
 
+def allocated_after_dropping(runs: int = 3, collect: bool = False) -> list[int]:
+    """On CUDA: torch's allocated bytes after each of ``runs`` graphed algorithms has made its
+    rollouts and updates and been dropped, the cycle collector off unless ``collect``. Equal
+    figures: a dropped one leaves nothing behind (each used to leave its capture streams' cuBLAS
+    workspaces, and its graphs of its own methods kept it in a cycle until a collection)."""
+    import gc
+
+    after = []
+    gc.collect()
+    gc.disable()
+    try:
+        for _ in range(runs):
+            alg = make_ppo("cuda_graph", "cuda")
+            updated(alg)
+            assert alg.graph_active and alg.act_graph_active
+            del alg
+            if collect:
+                gc.collect()
+            torch.cuda.synchronize()
+            after.append(torch.cuda.memory_allocated())
+    finally:
+        gc.enable()
+    return after
+
+
 def two_rank_worker(rank: int, store_path: str, kind: str, out_dir: str) -> None:
     """One of two gloo ranks: its own rollouts (seeds differ by rank), distributed updates, and
     its parameters and learning rates saved for the parent to compare."""

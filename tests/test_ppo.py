@@ -111,6 +111,14 @@ def test_cuda_graph_update_matches_rsl_rl() -> None:
         assert gaps["params"] < 1e-4 and gaps["lr_rel"] < 1e-5, report
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_dropped_graphed_updates_leave_no_allocations() -> None:
+    from tests.ppo_parity import allocated_after_dropping
+
+    first, *later = allocated_after_dropping()
+    assert later == [first] * len(later), (first, later)
+
+
 def test_device_ppo_is_a_ppo() -> None:
     assert issubclass(DevicePPO, PPO)
 

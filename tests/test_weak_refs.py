@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import gc
 import inspect
+import subprocess
+import sys
 import weakref
 
 import pytest
@@ -17,6 +19,7 @@ from dexloco import registry
 from dexloco.cuda_graph import GraphedStep, held_slots, tensor_slots
 from dexloco.managers import DomainRandomization, GoalCurriculum
 from dexloco.weak_refs import WeakHooks, weak_method
+from tests.conftest import ROOT
 
 
 class Owner:
@@ -94,3 +97,45 @@ def test_graphed_step_check_skips_an_owner_freed_since_the_capture() -> None:
     assert torch.equal(kept, torch.zeros(3))
     with pytest.raises(ReferenceError, match="the env of this graphed step was freed"):
         step.env
+
+
+def test_first_env_of_a_process_is_freed_without_the_cycle_collector() -> None:
+    """The first import of tensordict leaves a cycle through the frames that import it; made from
+    inside make_env, it held the first env of a process until a full collection."""
+    script = ("import gc, weakref\n"
+              "gc.disable()\n"
+              "from dexloco import registry\n"
+              "env = registry.make_env('confined_hier', 2, 'cpu')\n"
+              "freed = weakref.ref(env.unwrapped)\n"
+              "del env\n"
+              "print('freed' if freed() is None else 'alive')\n")
+    out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[-1] == "freed"
+
+
+def test_make_env_collects_the_garbage_cycles_its_build_leaves(monkeypatch) -> None:
+    """Warp's code generator, compiling a first build's kernels, keeps the tracebacks of errors it
+    handles in garbage cycles that hold the frames it ran under, the env's __init__ among them; a
+    stand-in here, on the CPU without compiling."""
+    from envs.confined import ConfinedEnv
+
+    init = ConfinedEnv.__init__
+
+    def init_leaving_a_traceback_cycle(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        try:
+            raise KeyError("a symbol the code generator looked up")
+        except KeyError as err:
+            kept = err  # noqa: F841 - this frame -> the error -> its traceback -> this frame, which holds self
+
+    monkeypatch.setattr(ConfinedEnv, "__init__", init_leaving_a_traceback_cycle)
+    gc.collect()
+    gc.disable()
+    try:
+        env = registry.make_env("confined_hier", 2, "cpu")
+        freed = weakref.ref(env.unwrapped)
+        del env
+        assert freed() is None, "make_env left a cycle holding the env"
+    finally:
+        gc.enable()
