@@ -17,9 +17,6 @@ from dataclasses import dataclass
 from typing import Any
 
 from dexloco.config import apply_overrides
-# at import, not in make_env: the first import of tensordict leaves a cycle through the importing
-# frames (torch.fx.wrap keeps its own frame), which held make_env's frame and so the first env of
-# a process until a full collection (docs/performance.md, sixty-sixth session)
 from dexloco.managers import wrap_managers
 
 
@@ -94,8 +91,9 @@ def make_env(task: str, num_envs: int | None = None, device: str = "cpu", overri
     env = wrap_managers(spec.env_class(env_cfg, device=device, terrain=terrain), env_cfg)
     # building can leave garbage cycles that hold the frames it ran in, the env's __init__ among
     # them: Warp's code generator keeps the tracebacks of errors it handles while compiling
-    # kernels. Left to a rare full collection, they kept the env alive past its last reference.
-    # They are young: collecting the young generations is enough, and takes microseconds where a
-    # full collection takes 0.3 s.
+    # kernels, and a first import of tensordict leaves torch.fx.wrap's frame in a cycle. Left to
+    # a rare full collection, they kept the env alive past its last reference (docs/performance.md,
+    # sixty-sixth session). They are young: collecting the young generations is enough, and takes
+    # microseconds where a full collection takes 0.3 s.
     gc.collect(1)
     return env
