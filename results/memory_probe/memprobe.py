@@ -52,7 +52,7 @@ def run_once():
     env = registry.make_env("confined_hier", n, dev, overrides=over)
     for _ in range(6):
         env.step(torch.zeros(n, 12, device=dev))
-    if "runner" in variant or variant in ("gc_effect", "gc_effect_twice"):
+    if "runner" in variant or variant == "gc_effect":
         ppo = "eager" if "eagerppo" in variant else "cuda_graph"
         runner = OnPolicyRunner(env, registry.make_train_cfg("confined_hier", {"ppo_update": ppo}), log_dir=None, device=dev)
         runner.learn(2)
