@@ -57,7 +57,6 @@ def test_weak_method_calls_through_and_refuses_once_freed() -> None:
 
 
 def test_dropped_env_with_managers_and_graphed_step_is_freed_without_the_cycle_collector() -> None:
-    registry.make_env("confined_hier", 8, "cpu")  # lazy imports may pin the first env of a process in a frame
     gc.collect()
     gc.disable()  # as in a large process, where full collections are rare
     try:
