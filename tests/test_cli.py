@@ -211,7 +211,7 @@ def test_benchmark_frees_each_env_before_building_the_next(tmp_path, monkeypatch
         assert all(ref() is None for ref in built), "an env of an earlier chunk is still alive"
         built.append(weakref.ref(self))
         init(self, *args, **kwargs)
-        self._graphed_stand_in = self  # the cycle a CUDA env has, on this CPU
+        self._cycle_stand_in = self  # a cycle through the env, as an object not ours may make
 
     monkeypatch.setattr(ConfinedEnv, "__init__", tracked)
     gc.disable()  # as in a large process, where full collections are rare
