@@ -128,6 +128,47 @@ def cuda_report() -> dict:
             "learning_rates": [s["Optimizer/learning_rate"] for _, s in ref["history"]]}
 
 
+def one_rank_report(device: str) -> dict:
+    """The several-GPU update path in a process group of one rank: NCCL on CUDA (all that one GPU
+    allows), gloo on CPU. rsl-rl's distributed update against its single-process one (with one
+    rank every all-reduce returns its input), ours against rsl-rl's distributed one, whether ours
+    kept off the CUDA graphs (no NCCL inside a capture) and, on CUDA, whether a minibatch with its
+    all-reduces read anything back to the host."""
+    import tempfile
+
+    import torch.distributed as dist
+
+    backend = "nccl" if device == "cuda" else "gloo"
+    kwargs = dict(learning_rate=3e-3, desired_kl=0.002)
+    group = {"global_rank": 0, "local_rank": 0, "world_size": 1}
+    single = updated(make_ppo("rsl_rl", device, **kwargs))
+    reads_host = None
+    with tempfile.TemporaryDirectory() as tmp:
+        dist.init_process_group(backend, init_method=f"file://{tmp}/store", rank=0, world_size=1)
+        try:
+            theirs = updated(make_ppo("rsl_rl", device, multi_gpu_cfg=group, **kwargs))
+            ours_alg = make_ppo("cuda_graph", device, multi_gpu_cfg=group, **kwargs)
+            ours = updated(ours_alg)
+            if device == "cuda":  # the communicator exists by now: its set-up is not a step's work
+                rollout(ours_alg, seed=7)
+                ours_alg._data = ours_alg._flat_storage()
+                idx = torch.arange(NUM_ENVS * STEPS // 4, device=device)
+                torch.cuda.set_sync_debug_mode("error")
+                try:
+                    ours_alg._minibatch(idx)
+                    reads_host = False
+                except RuntimeError:
+                    reads_host = True
+                finally:
+                    torch.cuda.set_sync_debug_mode("default")
+            used = dist.get_backend()
+        finally:
+            dist.destroy_process_group()
+    return {"backend": used, "theirs_vs_single": largest_gap(single, theirs), "ours_vs_theirs": largest_gap(theirs, ours),
+            "ours_multi_gpu": ours_alg.is_multi_gpu, "ours_graphed": ours_alg.use_cuda_graph or ours_alg.graph_policy_step,
+            "minibatch_reads_host": reads_host}
+
+
 def allocated_after_dropping(runs: int = 3, collect: bool = False) -> list[int]:
     """On CUDA: torch's allocated bytes after each of ``runs`` graphed algorithms has made its
     rollouts and updates and been dropped, the cycle collector off unless ``collect``. Equal

@@ -119,6 +119,20 @@ def test_dropped_graphed_updates_leave_no_allocations() -> None:
     assert later == [first] * len(later), (first, later)
 
 
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA"))])
+def test_a_one_rank_group_runs_the_several_gpu_update(device: str) -> None:
+    """With one GPU, NCCL can still carry every all-reduce of the several-GPU update."""
+    from tests.ppo_parity import one_rank_report
+
+    report = one_rank_report(device)
+    assert report["backend"] == ("nccl" if device == "cuda" else "gloo"), report
+    assert report["ours_multi_gpu"] and not report["ours_graphed"], report
+    assert report["minibatch_reads_host"] is (False if device == "cuda" else None), report
+    assert report["theirs_vs_single"]["params"] < 1e-6 and report["theirs_vs_single"]["lr_rel"] < 1e-5, report
+    assert report["ours_vs_theirs"]["params"] < 1e-4 and report["ours_vs_theirs"]["lr_rel"] < 1e-5, report
+
+
 def test_device_ppo_is_a_ppo() -> None:
     assert issubclass(DevicePPO, PPO)
 
