@@ -100,23 +100,28 @@ def act_gap() -> dict[str, float]:
     return gaps
 
 
+def minibatch_reads_back(alg: DevicePPO) -> bool:
+    """On CUDA: whether one op-by-op minibatch of a fresh rollout reads anything back to the host
+    (torch's sync debug mode raises at the first such read)."""
+    rollout(alg, seed=7)
+    alg._data = alg._flat_storage()
+    idx = torch.arange(NUM_ENVS * STEPS // 4, device="cuda")
+    torch.cuda.set_sync_debug_mode("error")
+    try:
+        alg._minibatch(idx)
+        return False
+    except RuntimeError:
+        return True
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+
+
 def cuda_report() -> dict:
     """On CUDA: rsl-rl's update against ours op by op and replayed as a graph, with the graph's
     state, and whether the eager update read anything back to the host (torch's sync debug mode)."""
     kwargs = dict(learning_rate=3e-3, desired_kl=0.002)
     ref = updated(make_ppo("rsl_rl", "cuda", **kwargs))
-    eager_alg = make_ppo("eager", "cuda", **kwargs)
-    rollout(eager_alg, seed=7)
-    torch.cuda.set_sync_debug_mode("error")
-    try:
-        eager_alg._data = eager_alg._flat_storage()
-        idx = torch.arange(NUM_ENVS * STEPS // 4, device="cuda")
-        eager_alg._minibatch(idx)  # raises if an op reads a value back to the host
-        minibatch_reads_host = False
-    except RuntimeError:
-        minibatch_reads_host = True
-    finally:
-        torch.cuda.set_sync_debug_mode("default")
+    minibatch_reads_host = minibatch_reads_back(make_ppo("eager", "cuda", **kwargs))
     eager = updated(make_ppo("eager", "cuda", **kwargs))
     graph_alg = make_ppo("cuda_graph", "cuda", **kwargs)
     graphed = updated(graph_alg)
@@ -150,17 +155,7 @@ def one_rank_report(device: str) -> dict:
             ours_alg = make_ppo("cuda_graph", device, multi_gpu_cfg=group, **kwargs)
             ours = updated(ours_alg)
             if device == "cuda":  # the communicator exists by now: its set-up is not a step's work
-                rollout(ours_alg, seed=7)
-                ours_alg._data = ours_alg._flat_storage()
-                idx = torch.arange(NUM_ENVS * STEPS // 4, device=device)
-                torch.cuda.set_sync_debug_mode("error")
-                try:
-                    ours_alg._minibatch(idx)
-                    reads_host = False
-                except RuntimeError:
-                    reads_host = True
-                finally:
-                    torch.cuda.set_sync_debug_mode("default")
+                reads_host = minibatch_reads_back(ours_alg)
             used = dist.get_backend()
         finally:
             dist.destroy_process_group()
