@@ -15,6 +15,8 @@ from tensordict import TensorDict
 from dexloco.ppo import DevicePPO
 
 NUM_ENVS, STEPS, ACTIONS = 64, 8, 4
+# a learning rate the adaptive KL rule moves within a few minibatches, so the rule itself is compared
+ADAPTIVE_KL = {"learning_rate": 3e-3, "desired_kl": 0.002}
 
 
 def make_ppo(kind: str, device: str = "cpu", **ppo_kwargs) -> PPO:
@@ -119,11 +121,10 @@ def minibatch_reads_back(alg: DevicePPO) -> bool:
 def cuda_report() -> dict:
     """On CUDA: rsl-rl's update against ours op by op and replayed as a graph, with the graph's
     state, and whether the eager update read anything back to the host (torch's sync debug mode)."""
-    kwargs = dict(learning_rate=3e-3, desired_kl=0.002)
-    ref = updated(make_ppo("rsl_rl", "cuda", **kwargs))
-    minibatch_reads_host = minibatch_reads_back(make_ppo("eager", "cuda", **kwargs))
-    eager = updated(make_ppo("eager", "cuda", **kwargs))
-    graph_alg = make_ppo("cuda_graph", "cuda", **kwargs)
+    ref = updated(make_ppo("rsl_rl", "cuda", **ADAPTIVE_KL))
+    minibatch_reads_host = minibatch_reads_back(make_ppo("eager", "cuda", **ADAPTIVE_KL))
+    eager = updated(make_ppo("eager", "cuda", **ADAPTIVE_KL))
+    graph_alg = make_ppo("cuda_graph", "cuda", **ADAPTIVE_KL)
     graphed = updated(graph_alg)
     return {"eager_vs_rsl_rl": largest_gap(ref, eager), "graph_vs_rsl_rl": largest_gap(ref, graphed),
             "graph_active": graph_alg.graph_active, "graph_failed": graph_alg._graph_failed,
@@ -144,24 +145,23 @@ def one_rank_report(device: str) -> dict:
     import torch.distributed as dist
 
     backend = "nccl" if device == "cuda" else "gloo"
-    kwargs = dict(learning_rate=3e-3, desired_kl=0.002)
     group = {"global_rank": 0, "local_rank": 0, "world_size": 1}
-    single = updated(make_ppo("rsl_rl", device, **kwargs))
+    single = updated(make_ppo("rsl_rl", device, **ADAPTIVE_KL))
     reads_host = None
     with tempfile.TemporaryDirectory() as tmp:
         dist.init_process_group(backend, init_method=f"file://{tmp}/store", rank=0, world_size=1)
         try:
-            theirs = updated(make_ppo("rsl_rl", device, multi_gpu_cfg=group, **kwargs))
-            ours_alg = make_ppo("cuda_graph", device, multi_gpu_cfg=group, **kwargs)
+            theirs = updated(make_ppo("rsl_rl", device, multi_gpu_cfg=group, **ADAPTIVE_KL))
+            ours_alg = make_ppo("cuda_graph", device, multi_gpu_cfg=group, **ADAPTIVE_KL)
             ours = updated(ours_alg)
             if device == "cuda":  # the communicator exists by now: its set-up is not a step's work
                 reads_host = minibatch_reads_back(ours_alg)
             used = dist.get_backend()
         finally:
             dist.destroy_process_group()
-    return {"backend": used, "theirs_vs_single": largest_gap(single, theirs), "ours_vs_theirs": largest_gap(theirs, ours),
-            "ours_multi_gpu": ours_alg.is_multi_gpu, "ours_graphed": ours_alg.use_cuda_graph or ours_alg.graph_policy_step,
-            "minibatch_reads_host": reads_host}
+    return {"backend": used, "theirs_vs_single": largest_gap(single, theirs),
+            "ours_vs_theirs": largest_gap(theirs, ours), "ours_multi_gpu": ours_alg.is_multi_gpu,
+            "ours_graphed": ours_alg.use_cuda_graph or ours_alg.graph_policy_step, "minibatch_reads_host": reads_host}
 
 
 def allocated_after_dropping(runs: int = 3, collect: bool = False) -> list[int]:
@@ -197,7 +197,7 @@ def two_rank_worker(rank: int, store_path: str, kind: str, out_dir: str) -> None
     dist.init_process_group("gloo", init_method=f"file://{store_path}", rank=rank, world_size=2)
     try:
         torch.set_num_threads(1)
-        alg = make_ppo(kind, learning_rate=3e-3, desired_kl=0.002,
+        alg = make_ppo(kind, **ADAPTIVE_KL,
                        multi_gpu_cfg={"global_rank": rank, "local_rank": rank, "world_size": 2})
         alg.broadcast_parameters()
         history = []

@@ -13,10 +13,10 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from cfg.base import TrainCfg
 from dexloco.config import ConfigError, apply_overrides
 from dexloco.ppo import DevicePPO
-from tests.ppo_parity import cuda_report, largest_gap, make_ppo, rollout, updated
+from tests.ppo_parity import ADAPTIVE_KL, cuda_report, largest_gap, make_ppo, rollout, updated
 
 VARIANTS = {
-    "adaptive": dict(learning_rate=3e-3, desired_kl=0.002),
+    "adaptive": ADAPTIVE_KL,
     "fixed, plain value loss, per-minibatch advantages": dict(
         schedule="fixed", use_clipped_value_loss=False, normalize_advantage_per_mini_batch=True),
 }
@@ -39,7 +39,8 @@ def test_eager_update_matches_rsl_rl(variant: str) -> None:
     assert moved > 1e-3  # the update did train
     rates = [s["Optimizer/learning_rate"] for _, s in ref["history"]]
     if kwargs.get("schedule", "adaptive") == "adaptive":
-        assert rates[-1] != pytest.approx(3e-3)  # the KL rule acted, so its device form is compared
+        # the KL rule acted, so its device form is compared
+        assert rates[-1] != pytest.approx(ADAPTIVE_KL["learning_rate"])
     else:
         assert rates == [1e-3, 1e-3]
 
@@ -72,13 +73,12 @@ def test_resumed_from_rsl_rl_s_checkpoint_the_update_still_matches() -> None:
     """A run trained with rsl-rl's update and resumed with ours (the default since the
     thirty-seventh session) goes on as rsl-rl's would: the learning rate the KL rule had reached
     and Adam's moments carry over. Each loads its own copy, as torch.load gives it."""
-    kwargs = dict(learning_rate=3e-3, desired_kl=0.002)
-    trained = make_ppo("rsl_rl", **kwargs)
+    trained = make_ppo("rsl_rl", **ADAPTIVE_KL)
     rollout(trained, seed=1)
     trained.update()
     saved = trained.save()
-    assert saved["optimizer_state_dict"]["param_groups"][0]["lr"] != pytest.approx(3e-3)
-    ref, ours = make_ppo("rsl_rl", **kwargs), make_ppo("eager", **kwargs)
+    assert saved["optimizer_state_dict"]["param_groups"][0]["lr"] != pytest.approx(ADAPTIVE_KL["learning_rate"])
+    ref, ours = make_ppo("rsl_rl", **ADAPTIVE_KL), make_ppo("eager", **ADAPTIVE_KL)
     ref.load(copy.deepcopy(saved), None, True)
     ours.load(copy.deepcopy(saved), None, True)
     assert_same_update(largest_gap(updated(ref, iterations=3), updated(ours, iterations=3)))
@@ -207,7 +207,7 @@ class _HostReads(TorchDispatchMode):
 
 
 def test_the_graphed_steps_read_nothing_back_to_the_host(monkeypatch) -> None:
-    alg = make_ppo("eager", learning_rate=3e-3, desired_kl=0.002)
+    alg = make_ppo("eager", **ADAPTIVE_KL)
     rollout(alg, seed=7)
     # Adam's step is left out: on CUDA it runs capturable and reads nothing, on a CPU it reads its
     # step counts
