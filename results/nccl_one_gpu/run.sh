@@ -27,15 +27,15 @@ for n in ${SIZES:-4096 8192}; do
   done
 done
 python - "$OUT/summary.json" <<'PY' 2>&1 | tee -a "$OUT/run.log"
-import glob, json, sys
+import json, sys
+from pathlib import Path
 from dexloco.provenance import device_name, versions
 from dexloco.scaling import read_rows, steady_rate
 import torch
 rows = []
-for path in sorted(glob.glob("/tmp/runs/*/confined_hier/*/progress.csv")):
-    name = path.split("/")[-2].split("_", 2)[-1]  # <time>_<variant>_<n>
-    variant, n = name.rsplit("_", 1)
-    data = read_rows(__import__("pathlib").Path(path))
+for path in sorted(Path("/tmp/runs").glob("*/confined_hier/*/progress.csv")):
+    variant, n = path.parent.name.split("_", 2)[-1].rsplit("_", 1)  # <date>_<time>_<variant>_<n>
+    data = read_rows(path)
     rate, timed = steady_rate(data, 10)
     rows.append({"variant": variant, "num_envs": int(n), "iterations": len(data), "timed_iterations": timed,
                  "env_steps_per_s": round(rate, 1), "success_rate_last": data[-1]["success_rate"]})
