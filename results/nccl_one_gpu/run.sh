@@ -26,23 +26,5 @@ for n in ${SIZES:-4096 8192}; do
       | tee -a "$OUT/run.log"
   done
 done
-python - "$OUT/summary.json" <<'PY' 2>&1 | tee -a "$OUT/run.log"
-import json, sys
-from pathlib import Path
-from dexloco.provenance import device_name, versions
-from dexloco.scaling import read_rows, steady_rate
-import torch
-rows = []
-for path in sorted(Path("/tmp/runs").glob("*/confined_hier/*/progress.csv")):
-    variant, n = path.parent.name.split("_", 2)[-1].rsplit("_", 1)  # <date>_<time>_<variant>_<n>
-    data = read_rows(path)
-    rate, timed = steady_rate(data, 10)
-    rows.append({"variant": variant, "num_envs": int(n), "iterations": len(data), "timed_iterations": timed,
-                 "env_steps_per_s": round(rate, 1), "success_rate_last": data[-1]["success_rate"]})
-out = {"device": device_name(torch.device("cuda")), "versions": versions(), "rows": rows}
-json.dump(out, open(sys.argv[1], "w"), indent=1)
-print(f"{'variant':8} {'envs':>6} {'its':>4} {'env steps/s':>12}")
-for r in rows:
-    print(f"{r['variant']:8} {r['num_envs']:6d} {r['iterations']:4d} {r['env_steps_per_s']:12.0f}")
-PY
+python results/run_rows.py /tmp/runs "$OUT/summary.json" 2>&1 | tee -a "$OUT/run.log"
 echo "total $(( $(date +%s) - start ))s" | tee -a "$OUT/run.log"
