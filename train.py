@@ -26,7 +26,8 @@ from dexloco import registry
 from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_json, load_checkpoint, parse_int,
                          parse_kv, pick_device, resolve_checkpoint, run_main, saved_env_steps, split_overrides)
 from dexloco.config import apply_overrides
-from dexloco.distributed import any_rank, context_from_env, init_cpu_group, leave_group, rank_device, rank_seeds
+from dexloco.distributed import (RankSyncCheck, any_rank, context_from_env, init_cpu_group, leave_group, rank_device,
+                                 rank_seeds)
 from dexloco.managers import GoalCurriculum, find_manager
 
 OWNED = {"task", "num_envs", "max_iterations", "max_minutes", "seed", "device", "run_name", "resume", "log_root"}
@@ -228,6 +229,8 @@ def main(argv: list[str]) -> int:
     progress = Progress(env, steps_per_it * ctx.world_size, start_it, start_it + train_cfg.max_iterations,
                         csv_path, max_seconds, first_env_steps=start_steps, say=say)
     runner.iteration_callbacks.append(progress)
+    if ctx.distributed:
+        runner.iteration_callbacks.append(RankSyncCheck(train_cfg.save_interval, progress.total_it, say))
     say(f"[train] task {task}: {env_cfg.num_envs} envs on {device}, {train_cfg.max_iterations} iterations "
         f"of {steps_per_it:,} env steps; writing {run_dir}", flush=True)
     try:

@@ -5,7 +5,8 @@
 ``num_envs`` is **per rank**: N ranks simulate N × num_envs environments together, each rank on
 ``cuda:<LOCAL_RANK>`` with its own terrains. rsl-rl averages the gradients over ranks (NCCL).
 Terrain seeds are spread so that no two ranks share one and none reaches the evaluation seeds;
-rank 0 alone writes the run directory (config, events, progress, checkpoints).
+rank 0 alone writes the run directory (config, events, progress, checkpoints). Every checkpoint
+interval and at the end the ranks' networks are compared (:class:`RankSyncCheck`).
 
 ``device=cpu`` runs the ranks as CPU processes whose all-reduces go over gloo instead (a machine
 without GPUs, and the tests of this path).
@@ -14,6 +15,7 @@ without GPUs, and the tests of this path).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from cfg.base import EVAL_SEED_OFFSET
@@ -95,6 +97,45 @@ def any_rank(flag: bool) -> bool:
     value = torch.tensor([int(flag)], device=device)
     dist.all_reduce(value, op=dist.ReduceOp.MAX)
     return bool(value.item())
+
+
+def rank_spread(tensors: Iterable) -> float:
+    """The largest difference between ranks in any element of ``tensors`` (0.0 outside a process
+    group). Ranks that train in step hold bitwise the same networks: every all-reduce hands each
+    the same sum. Reads the result back to the host, so call it between iterations."""
+    import torch
+    import torch.distributed as dist
+
+    if not (dist.is_available() and dist.is_initialized()):
+        return 0.0
+    on_host = dist.get_backend() != "nccl"  # nccl reduces only CUDA tensors, gloo here host ones
+    high = torch.cat([t.detach().reshape(-1).to("cpu" if on_host else t.device, torch.float64) for t in tensors])
+    low = high.clone()
+    dist.all_reduce(high, op=dist.ReduceOp.MAX)
+    dist.all_reduce(low, op=dist.ReduceOp.MIN)
+    return float((high - low).max()) if high.numel() else 0.0
+
+
+class RankSyncCheck:
+    """Iteration callback of a distributed run: every ``every`` iterations (the checkpoint
+    interval) and at ``last``, compares the ranks' actors and critics, normaliser statistics
+    included, and says whether they are still in step. Ranks that drift apart (a reduction
+    missed, a non-deterministic kernel) would otherwise train on silently, each its own policy,
+    while rank 0 alone is saved."""
+
+    def __init__(self, every: int, last: int, say: Callable = print) -> None:
+        self.every, self.last, self.say = every, last, say
+
+    def __call__(self, runner, it: int, loss_dict: dict, stats_dict: dict) -> None:
+        if (it + 1) % self.every and it + 1 != self.last:
+            return
+        alg = runner.alg
+        spread = rank_spread([*alg.actor.state_dict().values(), *alg.critic.state_dict().values()])
+        if spread == 0.0:
+            self.say(f"[train] ranks in step at iteration {it + 1}", flush=True)
+        else:
+            self.say(f"[train] warning: ranks out of step at iteration {it + 1}: networks differ by up to "
+                     f"{spread:.3g}; rank 0's is the one saved", flush=True)
 
 
 def leave_group() -> None:

@@ -6,12 +6,15 @@ Without pytest, so that the CUDA half can also run on a GPU host that lacks it:
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import torch
 from rsl_rl.algorithms import PPO
 from rsl_rl.models import MLPModel
 from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
 
+from dexloco.distributed import RankSyncCheck
 from dexloco.ppo import DevicePPO
 
 NUM_ENVS, STEPS, ACTIONS = 64, 8, 4
@@ -206,6 +209,13 @@ def two_rank_worker(rank: int, store_path: str, kind: str, out_dir: str) -> None
             torch.manual_seed(100 + it + 1000 * rank)
             history.append(alg.update()[1]["Optimizer/learning_rate"])
         params = {k: v.detach().clone() for k, v in alg.actor.state_dict().items()}
-        torch.save({"params": params, "rates": history}, f"{out_dir}/{kind}_{rank}.pt")
+        said = []
+        check = RankSyncCheck(every=50, last=2, say=lambda line, **_: said.append(line))
+        check(SimpleNamespace(alg=alg), 1, {}, {})  # the last iteration: in step
+        if rank == 1:
+            with torch.no_grad():
+                next(alg.critic.parameters()).view(-1)[0] += 1e-3
+        check(SimpleNamespace(alg=alg), 1, {}, {})  # rank 1 nudged: out of step by 1e-3
+        torch.save({"params": params, "rates": history, "said": said}, f"{out_dir}/{kind}_{rank}.pt")
     finally:
         dist.destroy_process_group()

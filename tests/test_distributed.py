@@ -69,6 +69,7 @@ def test_torchrun_on_cpu_trains_with_rank_zero_writing(tmp_path):
     assert len(seeds) == 2, res.stdout[-3000:]
     assert res.stdout.count("Synchronizing parameters for rank") == 2, "both ranks entered rsl-rl's distributed PPO"
     assert res.stdout.count("[train] it 2/2") == 1, "rank 0 alone reports progress"
+    assert res.stdout.count("[train] ranks in step at iteration 2") == 1, res.stdout[-3000:]
     runs = list((tmp_path / "confined_hier").iterdir())
     assert len(runs) == 1, "rank 0 alone writes a run directory"
     cfg = json.loads((runs[0] / "config.json").read_text())

@@ -139,7 +139,8 @@ def test_device_ppo_is_a_ppo() -> None:
 
 def test_two_ranks_stay_in_step_and_match_rsl_rl(tmp_path) -> None:
     """The several-GPU path on gloo: the KL all-reduced on the device gives every rank the same
-    learning rate, so the ranks' networks stay equal, and equal to rsl-rl's distributed update's."""
+    learning rate, so the ranks' networks stay equal, and equal to rsl-rl's distributed update's;
+    train.py's rank check finds them in step, and out of step once one rank's critic is nudged."""
     import torch.multiprocessing as mp
 
     from tests.ppo_parity import two_rank_worker
@@ -152,6 +153,10 @@ def test_two_ranks_stay_in_step_and_match_rsl_rl(tmp_path) -> None:
     for name, value in ours0["params"].items():
         assert torch.equal(value, ours1["params"][name]), name
         assert torch.allclose(value, theirs0["params"][name], atol=1e-5), name
+    for kind in ("rsl_rl", "eager"):  # train.py's check between iterations sees both states
+        in_step, nudged = got[kind, 0]["said"]
+        assert in_step == "[train] ranks in step at iteration 2", in_step
+        assert "ranks out of step at iteration 2: networks differ by up to 0.001;" in nudged, nudged
 
 
 class _FailingGraph:
