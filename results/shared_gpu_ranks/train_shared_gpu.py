@@ -19,6 +19,8 @@ and normaliser buffers) and its terrains; rank 0 gathers the hashes and prints o
 
 Ranks that trained in step hold bitwise the same networks (the all-reduce hands every rank the
 same sum); a rank that skipped a reduction or broadcast would differ from the first update on.
+train.py has since gained the same comparison of the networks (dexloco.distributed.RankSyncCheck,
+at each checkpoint interval); these hashes, which the H200 run used, also compare the terrains.
 """
 
 from __future__ import annotations
