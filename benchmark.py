@@ -61,9 +61,9 @@ import torch
 
 from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry
-from dexloco.cli import (RunConfig, UsageError, atomic_write_bytes, check_task, eval_env_cfg, load_checkpoint,
-                         make_policy, parse_int, parse_kv, pick_device, resolve_checkpoint, run_main, saved_env_steps,
-                         shipped_policy, split_overrides)
+from dexloco.cli import (RunConfig, UsageError, atomic_write_bytes, check_task, check_writable, eval_env_cfg,
+                         load_checkpoint, make_policy, parse_int, parse_kv, pick_device, resolve_checkpoint, run_main,
+                         saved_env_steps, shipped_policy, split_overrides)
 from dexloco.metrics import AUTHORS_COLUMNS, COLLISION_GROUPS, convergence_steps, read_progress, summarise
 from dexloco.provenance import device_name, versions
 from dexloco.report import comparison, load_results, write_outputs
@@ -152,6 +152,7 @@ def output_path(value: str | None) -> Path:
     out = Path(value or Path("logs") / "benchmark" / datetime.now().strftime("%Y-%m-%d_%H-%M-%S") / "benchmark.json")
     if out.suffix != ".json":
         raise UsageError(f"out must name a .json file, got {out}")
+    check_writable(out, "out")
     return out
 
 
@@ -184,6 +185,8 @@ def main(argv: list[str]) -> int:
         out = Path(out_arg) if out_arg is not None else None
         if out is not None and out.suffix != ".md":
             raise UsageError(f"compare writes Markdown: out must name a .md file, got {out}")
+        if out is not None:
+            check_writable(out, "out")
         table = comparison(load_results(inputs, mode="compare"))
         print(table, end="")
         if out is not None:

@@ -28,8 +28,8 @@ import torch
 
 from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry, robot
-from dexloco.cli import (UsageError, atomic_write_json, check_task, eval_env_cfg, load_checkpoint, make_policy,
-                         parse_int, parse_kv, pick_device, resolve_checkpoint, run_main, shipped_policy,
+from dexloco.cli import (UsageError, atomic_write_json, check_task, check_writable, eval_env_cfg, load_checkpoint,
+                         make_policy, parse_int, parse_kv, pick_device, resolve_checkpoint, run_main, shipped_policy,
                          split_overrides)
 from dexloco.config import to_dict
 from envs import terrain as T
@@ -87,6 +87,9 @@ def main(argv: list[str]) -> int:
     video = own.get("video", "true").lower()
     if video not in ("true", "false"):
         raise UsageError(f"video must be true or false, got {video!r}")
+    out = Path(own["out"]) if "out" in own else None
+    if out is not None:
+        check_writable(out, "out", folder=True)
     task = own.get("task")  # the checkpoint last: a bad argument fails before the shipped one is announced
     given = own.get("checkpoint")
     ckpt_path = resolve_checkpoint(given) if given else shipped_policy(task or "confined_hier")
@@ -96,7 +99,9 @@ def main(argv: list[str]) -> int:
     cfg = eval_env_cfg(run.env, {"num_envs": num_envs, "terrain.levels": json.dumps({level: 1.0}),
                                  "terrain.seed": EVAL_SEED_OFFSET + seed, "terrain.file": "", **env_over})
     beside = ckpt_path.parent / "play" if given else Path("logs") / "play" / run.task  # pretrained/ stays as shipped
-    out = Path(own["out"]) if "out" in own else beside / f"{ckpt_path.stem}_{level}_s{seed}"
+    if out is None:  # beside the checkpoint: its folder may be one this user cannot write in
+        out = beside / f"{ckpt_path.stem}_{level}_s{seed}"
+        check_writable(out, "out", folder=True)
     env = registry.make_env(run.task, cfg=cfg, device=device)
     policy, runner = make_policy(env, run, checkpoint, device)
     out = fresh_dir(out)

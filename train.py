@@ -23,8 +23,9 @@ from pathlib import Path
 from rsl_rl.runners import OnPolicyRunner
 
 from dexloco import registry
-from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_json, load_checkpoint, parse_int,
-                         parse_kv, pick_device, resolve_checkpoint, run_main, saved_env_steps, split_overrides)
+from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_json, check_writable, load_checkpoint,
+                         parse_int, parse_kv, pick_device, resolve_checkpoint, run_main, saved_env_steps,
+                         split_overrides)
 from dexloco.config import apply_overrides
 from dexloco.distributed import (RankSyncCheck, any_rank, context_from_env, init_cpu_group, leave_group, rank_device,
                                  rank_seeds)
@@ -204,8 +205,11 @@ def main(argv: list[str]) -> int:
         print(f"[train] rank {ctx.rank}/{ctx.world_size} on {device}: num_envs={env_cfg.num_envs} per rank "
               f"({env_cfg.num_envs * ctx.world_size} in all), terrain seed {terrain_seed}", flush=True)
 
+    log_root = Path(own.get("log_root", "logs"))
+    if ctx.is_main:
+        check_writable(log_root / task / "<time>", "log_root", folder=True)
     env = registry.make_env(task, cfg=env_cfg, device=device)  # fails before anything is written
-    run_dir = make_run_dir(Path(own.get("log_root", "logs")), task, train_cfg.run_name) if ctx.is_main else None
+    run_dir = make_run_dir(log_root, task, train_cfg.run_name) if ctx.is_main else None
     if run_dir is not None:
         atomic_write_json(run_dir / "config.json", run.to_json())
     runner = CheckpointingRunner(env, train_cfg.to_rsl_rl(), None if run_dir is None else str(run_dir), device, run)

@@ -106,6 +106,21 @@ def parse_int(name: str, value: str, minimum: int | None = None) -> int:
     return out
 
 
+def check_writable(path: Path, name: str, folder: bool = False) -> None:
+    """Stop now, in one line, where writing ``path`` (a file; with ``folder``, a folder to create)
+    would fail only after minutes of training or rollouts: the nearest folder that exists on its
+    way must be one this process may write in."""
+    if not folder and path.is_dir():
+        raise UsageError(f"{name}: {path} is a folder; name a file")
+    where = path.parent
+    while not where.exists():
+        where = where.parent
+    if not where.is_dir():
+        raise UsageError(f"{name}: cannot write {path}: {where} is a file, not a folder")
+    if not os.access(where, os.W_OK | os.X_OK):
+        raise UsageError(f"{name}: cannot write {path}: no permission to write in {where}")
+
+
 def _replace_atomically(path: Path, write: Callable[[str], None]) -> None:
     """Write ``path`` through ``write(tmp)`` on a temporary file beside it, then rename that over
     it: readers see the old file or the whole new one, never a torn one. The file gets the usual

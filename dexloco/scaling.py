@@ -147,7 +147,7 @@ def markdown(rows: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import announce, print_rows, write_rows
+    from dexloco.cli import UsageError, announce, check_writable, print_rows, write_rows
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.scaling", description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="confined_hier")
@@ -175,6 +175,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--target-success must lie in (0, 1], got {args.target_success}")
     if args.out and not args.out.endswith(".json"):
         parser.error(f"--out must be a .json path, got {args.out!r}")
+    if args.out:
+        try:
+            check_writable(Path(args.out), "--out")
+        except UsageError as exc:
+            parser.error(str(exc))
     if args.device == "cuda":
         if not torch.cuda.is_available():
             parser.error("--device cuda asked for, but no CUDA device is available (use --device cpu)")

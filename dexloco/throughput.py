@@ -263,8 +263,8 @@ def _measure_in_own_process(args: argparse.Namespace, num_envs: int) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dexloco.cli import (UsageError, announce, atomic_write_json, parse_kv, print_rows, split_overrides,
-                             write_rows)
+    from dexloco.cli import (UsageError, announce, atomic_write_json, check_writable, parse_kv, print_rows,
+                             split_overrides, write_rows)
 
     parser = argparse.ArgumentParser(prog="python -m dexloco.throughput", description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="confined_hier")
@@ -291,6 +291,11 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, ConfigError, registry.UnknownTaskError) as exc:
         parser.error(str(exc))
     out = Path(args.out) if args.out else None
+    if out:
+        try:
+            check_writable(out, "--out")
+        except UsageError as exc:
+            parser.error(str(exc))
     if args.graph_parity is not None:
         if args.graph_parity < 1:
             parser.error("--graph-parity needs a positive number of envs")

@@ -401,6 +401,26 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, script, args, messag
     assert tree(tmp_path) == before
 
 
+@pytest.mark.parametrize("script,args,message", [
+    ("train.py", ["task=confined_hier", "log_root={taken}/logs"], "log_root: cannot write {taken}/logs/confined_hier/"),
+    ("play.py", ["out={taken}/play"], "out: cannot write {taken}/play: {taken} is a file, not a folder"),
+    ("benchmark.py", ["out={taken}/b.json"], "out: cannot write {taken}/b.json: {taken} is a file, not a folder"),
+    ("benchmark.py", ["compare=a.json,b.json", "out={taken}/c.md"], "out: cannot write {taken}/c.md"),
+    ("benchmark.py", ["out={folder}"], "out: {folder} is a folder; name a file"),
+])
+def test_unwritable_outputs_stop_before_any_work(tmp_path, script, args, message):
+    """A path that cannot be written fails at once, not after the training or the rollouts."""
+    taken, folder = tmp_path / "taken", tmp_path / "results.json"
+    taken.write_text("a file where a folder is needed")
+    folder.mkdir()
+    before = tree(tmp_path)
+    res = run(script, *(a.format(taken=taken, folder=folder) for a in args), timeout=120)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr[-1500:]
+    assert lines[0].startswith("error: ") and message.format(taken=taken, folder=folder) in lines[0], lines[0]
+    assert tree(tmp_path) == before
+
+
 @pytest.mark.parametrize("script,first_line", [("train.py", "Train a dexloco task"), ("play.py", "Replay a checkpoint"),
                                                ("benchmark.py", "The paper's evaluation")])
 def test_help_prints_usage_and_runs_nothing(tmp_path, script, first_line):
