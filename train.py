@@ -7,14 +7,16 @@
 Writes logs/<task>/<timestamp>[_<run_name>]/: config.json (the resolved env and train configs),
 tensorboard events, progress.csv (one row per iteration) and model_<it>.pt checkpoints, each
 written atomically and carrying its run config. One progress line per iteration with an ETA.
-``max_minutes`` ends the run cleanly (with a checkpoint) once that much time has passed; resume
-continues it: the env-step count, the goal curriculum and the earlier progress rows carry over.
+``max_minutes`` ends the run cleanly (with a checkpoint) once that much time has passed, and so
+does Ctrl-C, after the iteration under way (a second Ctrl-C quits at once); resume continues
+it: the env-step count, the goal curriculum and the earlier progress rows carry over.
 ``resume=RUN_DIR`` takes that run's latest model_<it>.pt.
 """
 
 from __future__ import annotations
 
 import shlex
+import signal
 import time
 from collections.abc import Callable
 from datetime import datetime
@@ -34,8 +36,31 @@ from dexloco.managers import GoalCurriculum, find_manager
 OWNED = {"task", "num_envs", "max_iterations", "max_minutes", "seed", "device", "run_name", "resume", "log_root"}
 
 
-class TimeBudgetReached(Exception):
-    """Raised between iterations once ``max_minutes`` have passed; the run then saves and ends."""
+class StopEarly(Exception):
+    """Raised between iterations to end a run before ``max_iterations``; the run then saves and ends."""
+
+
+class StopOnCtrlC:
+    """While in use, the first Ctrl-C asks the run to stop after the iteration under way (so that
+    it is saved whole); a second quits at once, as Ctrl-C does elsewhere."""
+
+    def __init__(self, say: Callable = print) -> None:
+        self.requested = False
+        self.say = say
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        self.say("[train] Ctrl-C: stopping after this iteration and saving it; Ctrl-C again quits at once",
+                 flush=True)
+
+    def __enter__(self) -> StopOnCtrlC:
+        self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        signal.signal(signal.SIGINT, self._previous)
 
 
 class CheckpointingRunner(OnPolicyRunner):
@@ -74,8 +99,10 @@ class Progress:
     """One line per iteration, and the same figures as a CSV row."""
 
     def __init__(self, env, steps_per_iteration: int, first_it: int, total_it: int, csv_path: Path | None,
-                 max_seconds: float | None = None, first_env_steps: int = 0, say: Callable = print) -> None:
+                 max_seconds: float | None = None, first_env_steps: int = 0, say: Callable = print,
+                 ctrl_c: StopOnCtrlC | None = None) -> None:
         self.max_seconds = max_seconds
+        self.ctrl_c = ctrl_c
         self.say = say
         self.env = env.unwrapped
         self.steps_per_iteration = steps_per_iteration
@@ -107,9 +134,15 @@ class Progress:
             with self.csv_path.open("a") as f:
                 f.write(f"{it},{self.env_steps},{elapsed:.2f},{rate:.1f},{ret:.5f},{success:.5f},"
                         + ",".join(f"{v:.5f}" for v in levels) + "\n")
-        # every rank has the same max_seconds and must stop at the same iteration
-        if self.max_seconds is not None and any_rank(elapsed >= self.max_seconds) and it + 1 < self.total_it:
-            raise TimeBudgetReached
+        if it + 1 < self.total_it:
+            self._stop_if_asked(elapsed)
+
+    def _stop_if_asked(self, elapsed: float) -> None:
+        out_of_time = self.max_seconds is not None and elapsed >= self.max_seconds
+        interrupted = self.ctrl_c is not None and self.ctrl_c.requested
+        if any_rank(out_of_time or interrupted):  # all ranks stop at the same iteration, or they hang
+            raise StopEarly("Ctrl-C" if interrupted else "max_minutes reached" if out_of_time
+                            else "another rank stopped")
 
 
 def trained_env_steps(checkpoint: dict, previous: RunConfig) -> int:
@@ -230,25 +263,27 @@ def main(argv: list[str]) -> int:
               f" ({copied} earlier progress rows kept)")
     say = print if ctx.is_main else (lambda *a, **k: None)  # one voice: rank 0 speaks for all ranks
     steps_per_it = train_cfg.num_steps_per_env * env_cfg.num_envs
+    ctrl_c = StopOnCtrlC(say)
     progress = Progress(env, steps_per_it * ctx.world_size, start_it, start_it + train_cfg.max_iterations,
-                        csv_path, max_seconds, first_env_steps=start_steps, say=say)
+                        csv_path, max_seconds, first_env_steps=start_steps, say=say, ctrl_c=ctrl_c)
     runner.iteration_callbacks.append(progress)
     if ctx.distributed:
         runner.iteration_callbacks.append(RankSyncCheck(train_cfg.save_interval, progress.total_it, say))
     say(f"[train] task {task}: {env_cfg.num_envs} envs on {device}, {train_cfg.max_iterations} iterations "
         f"of {steps_per_it:,} env steps; writing {run_dir}", flush=True)
     try:
-        runner.learn(train_cfg.max_iterations)
-    except TimeBudgetReached:
+        with ctrl_c:
+            runner.learn(train_cfg.max_iterations)
+    except StopEarly as stop:
         last = f"model_{runner.current_learning_iteration}.pt"  # rsl-rl numbers checkpoints from 0
         if run_dir is not None:
             runner.save(str(run_dir / last))
-        say(f"[train] max_minutes reached after iteration {runner.current_learning_iteration + 1}; saved {last}")
+        say(f"[train] {stop} after iteration {runner.current_learning_iteration + 1}; saved {last}")
     finally:
         leave_group()
     env.unwrapped.sim.raise_on_overflow()
     say(f"[train] done: {progress.env_steps:,} env steps; checkpoints in {run_dir}")
-    return 0
+    return 130 if ctrl_c.requested else 0  # a shell's `train && benchmark` stops where the user did
 
 
 if __name__ == "__main__":

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -70,6 +72,42 @@ def test_resume_continues(trained, tmp_path):
     assert torch.load(new_dir / "model_2.pt", weights_only=False)["infos"]["env_steps"] == 2 * 64 + 32
     rows = [r.split(",") for r in (new_dir / "progress.csv").read_text().strip().splitlines()[1:]]
     assert [(int(r[0]), int(r[1])) for r in rows] == [(0, 64), (1, 128), (2, 160)], "the curve keeps its history"
+
+
+def _saved_iterations(run_dir: Path) -> list[int]:
+    return sorted(int(p.stem.split("_")[1]) for p in run_dir.glob("model_*.pt"))
+
+
+def test_ctrl_c_stops_after_the_iteration_under_way_and_saves_it(tmp_path):
+    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), "task=confined_hier", "max_iterations=5000",
+                             f"log_root={tmp_path}", *SMALL], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=ROOT)
+    seen = []
+    for line in proc.stdout:
+        seen.append(line)
+        if line.startswith("[train] it 3/"):
+            proc.send_signal(signal.SIGINT)
+            break
+    out, err = proc.communicate(timeout=300)
+    out = "".join(seen) + out
+    assert proc.returncode == 130, err[-2000:]
+    assert "Ctrl-C: stopping after this iteration" in out
+    stopped = re.search(r"\[train\] Ctrl-C after iteration (\d+); saved model_(\d+)\.pt", out)
+    assert stopped and int(stopped[2]) == int(stopped[1]) - 1 >= 2, out[-2000:]
+    run_dir = next((tmp_path / "confined_hier").iterdir())
+    last = int(stopped[2])
+    assert _saved_iterations(run_dir)[-1] == last < 4999
+    assert torch.load(run_dir / f"model_{last}.pt", weights_only=False)["iter"] == last
+    rows = (run_dir / "progress.csv").read_text().splitlines()[1:]
+    assert int(rows[-1].split(",")[0]) == last, "the saved iteration is the last one logged"
+
+
+def test_max_minutes_ends_the_run_with_a_checkpoint(tmp_path):
+    res = run("train.py", "task=confined_hier", "max_iterations=5000", "max_minutes=0.0001", f"log_root={tmp_path}",
+              *SMALL)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "[train] max_minutes reached after iteration 1; saved model_0.pt" in res.stdout, res.stdout[-2000:]
+    assert _saved_iterations(next((tmp_path / "confined_hier").iterdir())) == [0]
 
 
 def test_compiled_training_saves_plain_checkpoints(tmp_path):
