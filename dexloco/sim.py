@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from dexloco.streams import warp_device, warp_stream  # first: it quiets Warp before mujoco_warp initialises it
+from dexloco.streams import init_warp, warp_device, warp_stream  # first: it quiets Warp before mujoco_warp initialises it
 
 import mujoco_warp as mjw  # noqa: E402
 
@@ -127,7 +127,7 @@ class BatchedSim(StateViews):
             raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
         if decimation < 1:
             raise ValueError(f"decimation must be >= 1, got {decimation}")
-        wp.init()
+        init_warp()
         self.device = torch_device(device)
         self.wp_device = warp_device(self.device)
         self.mj_model = mj_model

@@ -3,13 +3,42 @@ launches are ordered with torch's work (and captured with it in a CUDA graph).""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+import os
+import sys
+from collections.abc import Iterator, Sequence
 
 import torch
 import warp as wp
 
 wp.config.quiet = True
 wp.config.log_level = wp.LOG_WARNING  # no line per loaded kernel module
+_warp_ready = False
+
+
+def init_warp() -> None:
+    """``wp.init()``, once; where torch sees no CUDA, without the line Warp's native code writes to
+    stderr on finding no CUDA driver: the CPU is what is meant there, and that line would stand in
+    every CPU run and before every one-line ``error:`` of our scripts."""
+    global _warp_ready
+    if _warp_ready:
+        return
+    with contextlib.nullcontext() if torch.cuda.is_available() else _native_stderr_discarded():
+        wp.init()
+    _warp_ready = True
+
+
+@contextlib.contextmanager
+def _native_stderr_discarded() -> Iterator[None]:
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 # (device index, CUDA handle) -> Warp's wrapper. One per stream for the process: a wrapper that is
 # garbage-collected unregisters its handle from Warp, even while a newer wrapper of the same
@@ -40,7 +69,7 @@ def warp_device(device: torch.device) -> str:
 def warp_arrays(tensors: Sequence[torch.Tensor], device: torch.device) -> list[wp.array]:
     """Zero-copy Warp views of ``tensors`` moved to ``device``, for tables a kernel reads on every
     call: make them once and keep them (each view keeps its tensor alive)."""
-    wp.init()  # idempotent; the views need Warp's runtime
+    init_warp()  # the views need Warp's runtime
     return [wp.from_torch(t.to(device).contiguous()) for t in tensors]
 
 

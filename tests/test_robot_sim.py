@@ -163,3 +163,12 @@ def test_check_command():
     assert float(m[1]) > 0
     assert 0.22 <= float(m[2]) <= 0.36
     assert int(m[3]) == 0
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="Warp's no-driver line is written only where CUDA is missing")
+def test_warp_starts_without_a_cuda_warning_on_cpu():
+    res = subprocess.run([sys.executable, "-c", "from dexloco.streams import init_warp; init_warp(); init_warp(); "
+                          "import warp; print(warp.get_cuda_device_count())"], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0 and res.stdout.strip() == "0", res.stderr[-1500:]
+    assert res.stderr == "", res.stderr
