@@ -26,8 +26,8 @@ from rsl_rl.runners import OnPolicyRunner
 
 from dexloco import registry
 from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_json, check_writable, load_checkpoint,
-                         parse_int, parse_kv, pick_device, resolve_checkpoint, run_main, saved_env_steps,
-                         split_overrides)
+                         load_weights, parse_int, parse_kv, pick_device, resolve_checkpoint, run_main,
+                         saved_env_steps, split_overrides)
 from dexloco.config import apply_overrides
 from dexloco.distributed import (RankSyncCheck, any_rank, context_from_env, init_cpu_group, leave_group, rank_device,
                                  rank_seeds)
@@ -169,8 +169,8 @@ def copy_history(checkpoint_path: Path, csv_path: Path, first_it: int) -> int:
     return len(kept)
 
 
-def make_run_dir(log_root: Path, task: str, run_name: str) -> Path:
-    """logs/<task>/<timestamp>[_<run_name>]; a suffix keeps an existing folder untouched."""
+def new_run_dir(log_root: Path, task: str, run_name: str) -> Path:
+    """logs/<task>/<timestamp>[_<run_name>], not yet made; a suffix keeps an existing folder untouched."""
     stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
     name = stamp + (f"_{run_name}" if run_name else "")
     run_dir = log_root / task / name
@@ -178,7 +178,6 @@ def make_run_dir(log_root: Path, task: str, run_name: str) -> Path:
     while run_dir.exists():
         run_dir = run_dir.with_name(f"{name}-{suffix}")
         suffix += 1
-    run_dir.mkdir(parents=True)
     return run_dir
 
 
@@ -242,14 +241,16 @@ def main(argv: list[str]) -> int:
     if ctx.is_main:
         check_writable(log_root / task / "<time>", "log_root", folder=True)
     env = registry.make_env(task, cfg=env_cfg, device=device)  # fails before anything is written
-    run_dir = make_run_dir(log_root, task, train_cfg.run_name) if ctx.is_main else None
-    if run_dir is not None:
-        atomic_write_json(run_dir / "config.json", run.to_json())
+    run_dir = new_run_dir(log_root, task, train_cfg.run_name) if ctx.is_main else None
     runner = CheckpointingRunner(env, train_cfg.to_rsl_rl(), None if run_dir is None else str(run_dir), device, run)
+    if checkpoint is not None:  # a checkpoint of other shapes fails here, before the run's folder is made
+        load_weights(runner, checkpoint, resume)
+    if run_dir is not None:
+        run_dir.mkdir(parents=True)
+        atomic_write_json(run_dir / "config.json", run.to_json())
     start_it, start_steps = 0, 0
     csv_path = None if run_dir is None else run_dir / "progress.csv"
     if checkpoint is not None:
-        runner.alg.load(checkpoint, None, True)
         runner.current_learning_iteration = checkpoint.get("iter") or 0
         start_it = runner.current_learning_iteration + 1
         start_steps = trained_env_steps(checkpoint, previous)

@@ -288,16 +288,27 @@ def eval_env_cfg(env_cfg: Any, overrides: dict[str, Any]) -> Any:
     return apply_overrides(env_cfg, {**fixed, **overrides})
 
 
+def load_weights(runner, checkpoint: dict, source: object) -> None:
+    """Load a checkpoint's networks, optimiser and normaliser into ``runner``; one that does not
+    fit (observations or network sizes other than this config's) is a UsageError naming the first
+    mismatch, not torch's page of them."""
+    try:
+        runner.alg.load(checkpoint, None, True)
+    except (RuntimeError, KeyError) as exc:
+        lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+        first = next((line for line in lines if line.startswith(("size mismatch", "Missing", "Unexpected"))),
+                     lines[0] if lines else repr(exc))
+        raise UsageError(f"{source} does not fit this config's networks (its observations or network sizes "
+                         f"differ): {first}") from None
+
+
 def make_policy(env, run: RunConfig, checkpoint: dict, device: str, sample: bool = False):
     """The checkpoint's actor as a callable obs → actions (inference mode): the Gaussian's mean,
     or with ``sample`` a draw from it as in training."""
     from rsl_rl.runners import OnPolicyRunner
 
     runner = OnPolicyRunner(env, run.train.to_rsl_rl(), log_dir=None, device=device)
-    try:
-        runner.alg.load(checkpoint, None, True)
-    except (RuntimeError, KeyError) as exc:
-        raise UsageError(f"checkpoint does not fit the {run.task} policy: {str(exc).splitlines()[0]}") from None
+    load_weights(runner, checkpoint, f"the {run.task} checkpoint")
     policy = runner.get_inference_policy(device)
     if sample:
         return (lambda obs: policy(obs, stochastic_output=True)), runner

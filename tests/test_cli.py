@@ -429,6 +429,11 @@ def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
     ("benchmark.py", ["compare=a.json", "seed=1"], "compare= sets earlier results side by side and takes only out="),
     ("benchmark.py", ["checkpoint=model_1.pt", "actions=greedy"], "actions must be one of mean, sample"),
     ("benchmark.py", ["checkpoint=model_1.pt", "train.algorithm.gamma=0.9"], "train.algorithm.gamma has no effect here"),
+    ("train.py", ["task=confined_hier", "num_envs=8", f"resume={shipped_checkpoint('confined_hier')}",
+                  "train.actor.hidden_dims=[64,64]"], ".pt does not fit this config's networks"),
+    ("play.py", [f"checkpoint={shipped_checkpoint('confined_hier')}", "observations.scan_x=[0.1,0.2]"],
+     "the confined_hier checkpoint does not fit this config's networks (its observations or network sizes differ): "
+     "size mismatch for obs_normalizer._mean"),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, script, args, message):
     before = tree(tmp_path)
