@@ -21,7 +21,8 @@ class SimCfg:
     # one world's constraint rows at 73 (robots tumbling among pyramids), 3.5× below 256.
     nconmax: int = 64  # contacts per world, pooled over all worlds (broadphase pairs count too)
     njmax: int = 256  # constraint rows per world, each world on its own
-    backend: str = "auto"  # warp (MuJoCo-Warp) | mujoco (MuJoCo C threads, CPU) | auto: warp on CUDA, else mujoco
+    # warp: MuJoCo-Warp; mujoco: MuJoCo C threads, CPU; auto: warp on CUDA, else mujoco
+    backend: Literal["auto", "warp", "mujoco"] = "auto"
     threads: int = 0  # MuJoCo C backend: worker threads (0: one per core)
     cuda_graph: bool = True  # on CUDA (Warp backend): replay the whole env step as one CUDA graph
 
@@ -58,7 +59,7 @@ class ObservationCfg:
 class CommandCfg:
     # global: the final goal (end-to-end); local: the planner's pose (hierarchical);
     # skills: (vx, vy, wz, h, roll, pitch) towards the planner's pose (parameterised skills)
-    mode: str = "local"
+    mode: Literal["global", "local", "skills"] = "local"
     speed: float = 0.5  # m/s, skills mode
     yaw_rate: float = 1.57  # rad/s, skills mode
     yaw_band: float = 0.2  # rad: the yaw-rate command ramps to its maximum over this error
@@ -91,7 +92,7 @@ class PlannerCfg:
     # goal: candidates laid out along the direction to the final goal, so a robot that has turned
     # away is sent back towards it (with the goal capture above, run 9: 61 % easy on CPU, against
     # 4 % for run 8 at the same budget); body: along the robot's heading, as the paper reads
-    frame: str = "goal"
+    frame: Literal["goal", "body"] = "goal"
 
 
 @dataclass
@@ -175,7 +176,7 @@ class ConfinedEnvCfg:
 @dataclass
 class PPOCfg:  # authors' values
     learning_rate: float = 1e-3
-    schedule: str = "adaptive"
+    schedule: Literal["adaptive", "fixed"] = "adaptive"  # rsl-rl reads any other word as fixed
     desired_kl: float = 0.01
     gamma: float = 0.99
     lam: float = 0.95
