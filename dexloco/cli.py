@@ -48,7 +48,8 @@ each task's own values, and a run's config.json the values it ran with."""
 
 
 def run_main(main: Callable[[list[str]], int]) -> None:
-    """Run ``main(argv)``; turn the expected failures into one line and a non-zero exit.
+    """Run ``main(argv)``; turn the expected failures into one line and a non-zero exit (with
+    ``DEXLOCO_TRACEBACK=1`` in the environment, the traceback instead).
 
     ``-h``, ``--help`` or ``help`` anywhere prints the calling script's usage (its docstring)."""
     argv = sys.argv[1:]
@@ -58,6 +59,8 @@ def run_main(main: Callable[[list[str]], int]) -> None:
     try:
         sys.exit(main(argv))
     except (UsageError, ConfigError, registry.UnknownTaskError, FileNotFoundError) as exc:
+        if os.environ.get("DEXLOCO_TRACEBACK"):  # for a developer who wants to see where it was raised
+            raise
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
     except KeyboardInterrupt:

@@ -16,7 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from dexloco.config import apply_overrides
+from dexloco.config import ConfigError, apply_overrides
 from dexloco.managers import wrap_managers
 
 
@@ -88,7 +88,12 @@ def make_env(task: str, num_envs: int | None = None, device: str = "cpu", overri
     if num_envs is not None:
         all_overrides["num_envs"] = num_envs
     env_cfg = apply_overrides(cfg if cfg is not None else spec.env_cfg(), all_overrides)
-    env = wrap_managers(spec.env_class(env_cfg, device=device, terrain=terrain), env_cfg)
+    try:
+        env = wrap_managers(spec.env_class(env_cfg, device=device, terrain=terrain), env_cfg)
+    except ConfigError:
+        raise
+    except ValueError as exc:  # the env's own checks of values the config types cannot express
+        raise ConfigError(f"{task}: {exc}") from exc
     # building can leave garbage cycles that hold the frames it ran in, the env's __init__ among
     # them: Warp's code generator keeps the tracebacks of errors it handles while compiling
     # kernels, and a first import of tensordict leaves torch.fx.wrap's frame in a cycle. Left to

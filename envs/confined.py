@@ -53,6 +53,10 @@ def terrain_for(cfg) -> T.Terrain:
 
 def max_episode_length(cfg) -> int:
     """Policy steps in one full-length episode of an env built from ``cfg`` (the time limit)."""
+    if cfg.sim.decimation < 1:
+        raise ValueError(f"sim.decimation must be >= 1, got {cfg.sim.decimation}")
+    if cfg.termination.episode_length_s <= 0:
+        raise ValueError(f"termination.episode_length_s must be positive, got {cfg.termination.episode_length_s}")
     return int(math.ceil(cfg.termination.episode_length_s / (robot.TIMESTEP * cfg.sim.decimation)))
 
 

@@ -68,6 +68,9 @@ def _penetration_kernel(floor: wp.array2d(dtype=wp.float32), ceiling: wp.array2d
 
 def candidate_grid(cfg) -> torch.Tensor:
     """All combinations of the config's candidate values, (C, 6) in POSE_FIELDS order (radians)."""
+    empty = [name for name in ("x", "y", "heights", "roll_deg", "pitch_deg", "yaw_deg") if not len(getattr(cfg, name))]
+    if empty:
+        raise ValueError(f"planner.{empty[0]} is empty: every candidate axis needs at least one value")
     deg = math.pi / 180.0
     rows = itertools.product(cfg.x, cfg.y, cfg.heights, [r * deg for r in cfg.roll_deg],
                              [p * deg for p in cfg.pitch_deg], [y * deg for y in cfg.yaw_deg])

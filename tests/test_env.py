@@ -458,5 +458,9 @@ def test_planner_frame_body_or_goal(frame, expected_xy):
 
 
 def test_planner_frame_is_checked():
-    with pytest.raises(ValueError, match="planner.frame must be one of body, goal"):
+    with pytest.raises(ConfigError, match="'world' is not a valid value; choose one of 'goal', 'body'"):
         registry.make_env("confined_hier", 1, "cpu", **{"planner.frame": "world"})
+    cfg = registry.make_env_cfg("confined_hier", num_envs=1)
+    cfg.planner = PlannerCfg(frame="world")  # a config built in code, past the override check
+    with pytest.raises(ValueError, match="planner.frame must be one of body, goal"):
+        registry.make_env("confined_hier", cfg=cfg, device="cpu")

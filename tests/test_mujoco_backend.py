@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
 from dexloco import registry, robot
+from dexloco.config import ConfigError
 from dexloco.sim_mujoco import build_mujoco_sim
 from envs import tunnel
 from tests.conftest import one_pyramid_terrain, standing_qpos
@@ -81,5 +84,9 @@ def test_env_runs_on_mujoco_backend_by_default_on_cpu():
 
 
 def test_backend_choice_is_checked():
-    with pytest.raises(ValueError, match="sim.backend must be one of"):
+    with pytest.raises(ConfigError, match="'physx' is not a valid value; choose one of 'auto', 'warp', 'mujoco'"):
         registry.make_env("confined_hier", 2, "cpu", **{"sim.backend": "physx"})
+    cfg = registry.make_env_cfg("confined_hier", num_envs=2)
+    cfg.sim = dataclasses.replace(cfg.sim, backend="physx")  # a config built in code, past the override check
+    with pytest.raises(ValueError, match="sim.backend must be one of"):
+        registry.make_env("confined_hier", cfg=cfg, device="cpu")
