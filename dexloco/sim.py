@@ -21,7 +21,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from dexloco.streams import init_warp, warp_device, warp_stream  # first: it quiets Warp before mujoco_warp initialises it
+# first: it quiets Warp before mujoco_warp initialises it
+from dexloco.streams import init_warp, warp_device, warp_stream
 
 import mujoco_warp as mjw  # noqa: E402
 
