@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import runpy
 import signal
 import subprocess
 import sys
@@ -24,6 +25,19 @@ SMALL = ["num_envs=8", "train.num_steps_per_env=8"]
 def run(script: str, *args: str, timeout: int = 600, cwd: Path = ROOT) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True, text=True,
                           timeout=timeout, cwd=cwd)
+
+
+def run_here(script: str, *args: str, capfd, monkeypatch) -> tuple[int, str]:
+    """``script`` run as ``python script args`` would run it, but in this process, where the
+    imports are already paid for (about 8 s a process on two cores): its exit status and stderr,
+    read at the file descriptor, so that lines native code writes count too."""
+    monkeypatch.chdir(ROOT)
+    monkeypatch.setattr(sys, "argv", [str(ROOT / script), *args])
+    monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))  # play.py sets it; undone after
+    capfd.readouterr()
+    with pytest.raises(SystemExit) as done:
+        runpy.run_path(str(ROOT / script), run_name="__main__")
+    return done.value.code, capfd.readouterr().err
 
 
 def tree(path: Path) -> set[str]:
@@ -445,13 +459,29 @@ def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
      "the confined_hier checkpoint does not fit this config's networks (its observations or network sizes differ): "
      "size mismatch for obs_normalizer._mean"),
 ])
-def test_bad_input_is_one_line_and_writes_nothing(tmp_path, script, args, message):
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capfd, monkeypatch, script, args, message):
     before = tree(tmp_path)
-    res = run(script, *args, f"log_root={tmp_path}" if script == "train.py" else f"out={tmp_path / 'x.json'}")
-    assert res.returncode != 0
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], res.stderr[-1500:]
+    rc, err = run_here(script, *args, f"log_root={tmp_path}" if script == "train.py" else f"out={tmp_path / 'x.json'}",
+                       capfd=capfd, monkeypatch=monkeypatch)
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], err[-1500:]
     assert tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("script,args,message", [
+    ("train.py", ["task=confined_hier", "num_envs=8", "rewards.collision.func=nope"], "unknown term 'nope'"),
+    ("play.py", ["level=hardest"], "level must be one of easy, medium, hard"),
+    ("benchmark.py", ["levels=easy,extreme"], "levels must be a comma-separated subset"),
+])
+def test_bad_input_ends_a_fresh_process_with_one_line(tmp_path, script, args, message):
+    """The same, as a user meets it: a new process, whose first Warp start (the first case builds
+    the env's planner) and imports could write lines of their own."""
+    res = run(script, *args, f"log_root={tmp_path}" if script == "train.py" else f"out={tmp_path / 'x.json'}")
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr[-1500:]
+    assert lines[0].startswith("error:") and message in lines[0], lines[0]
+    assert not any(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize("script,args,message", [
@@ -461,15 +491,16 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path, script, args, messag
     ("benchmark.py", ["compare=a.json,b.json", "out={taken}/c.md"], "out: cannot write {taken}/c.md"),
     ("benchmark.py", ["out={folder}"], "out: {folder} is a folder; name a file"),
 ])
-def test_unwritable_outputs_stop_before_any_work(tmp_path, script, args, message):
+def test_unwritable_outputs_stop_before_any_work(tmp_path, capfd, monkeypatch, script, args, message):
     """A path that cannot be written fails at once, not after the training or the rollouts."""
     taken, folder = tmp_path / "taken", tmp_path / "results.json"
     taken.write_text("a file where a folder is needed")
     folder.mkdir()
     before = tree(tmp_path)
-    res = run(script, *(a.format(taken=taken, folder=folder) for a in args), timeout=120)
-    lines = res.stderr.strip().splitlines()
-    assert res.returncode == 2 and len(lines) == 1, res.stderr[-1500:]
+    rc, err = run_here(script, *(a.format(taken=taken, folder=folder) for a in args), capfd=capfd,
+                       monkeypatch=monkeypatch)
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1, err[-1500:]
     assert lines[0].startswith("error: ") and message.format(taken=taken, folder=folder) in lines[0], lines[0]
     assert tree(tmp_path) == before
 
