@@ -169,16 +169,21 @@ def copy_history(checkpoint_path: Path, csv_path: Path, first_it: int) -> int:
     return len(kept)
 
 
-def new_run_dir(log_root: Path, task: str, run_name: str) -> Path:
-    """logs/<task>/<timestamp>[_<run_name>], not yet made; a suffix keeps an existing folder untouched."""
+def make_run_dir(log_root: Path, task: str, run_name: str) -> Path:
+    """Make logs/<task>/<timestamp>[_<run_name>]; a suffix keeps an existing folder untouched,
+    one that a run started in the same second made a moment ago included (a sweep's seeds)."""
     stamp = datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
     name = stamp + (f"_{run_name}" if run_name else "")
-    run_dir = log_root / task / name
-    suffix = 1
-    while run_dir.exists():
-        run_dir = run_dir.with_name(f"{name}-{suffix}")
-        suffix += 1
-    return run_dir
+    parent = log_root / task
+    parent.mkdir(parents=True, exist_ok=True)
+    run_dir, suffix = parent / name, 1
+    while True:
+        try:
+            run_dir.mkdir()  # the check and the making in one step: no other run can come between
+            return run_dir
+        except FileExistsError:
+            run_dir = parent / f"{name}-{suffix}"
+            suffix += 1
 
 
 def _hms(seconds: float) -> str:
@@ -241,12 +246,12 @@ def main(argv: list[str]) -> int:
     if ctx.is_main:
         check_writable(log_root / task / "<time>", "log_root", folder=True)
     env = registry.make_env(task, cfg=env_cfg, device=device)  # fails before anything is written
-    run_dir = new_run_dir(log_root, task, train_cfg.run_name) if ctx.is_main else None
-    runner = CheckpointingRunner(env, train_cfg.to_rsl_rl(), None if run_dir is None else str(run_dir), device, run)
+    runner = CheckpointingRunner(env, train_cfg.to_rsl_rl(), None, device, run)
     if checkpoint is not None:  # a checkpoint of other shapes fails here, before the run's folder is made
         load_weights(runner, checkpoint, resume)
+    run_dir = make_run_dir(log_root, task, train_cfg.run_name) if ctx.is_main else None
     if run_dir is not None:
-        run_dir.mkdir(parents=True)
+        runner.logger.log_dir = str(run_dir)  # rsl-rl's writer and checkpoints go there from learn() on
         atomic_write_json(run_dir / "config.json", run.to_json())
     start_it, start_steps = 0, 0
     csv_path = None if run_dir is None else run_dir / "progress.csv"

@@ -9,6 +9,7 @@ import runpy
 import signal
 import subprocess
 import sys
+from datetime import datetime
 from pathlib import Path
 
 import numpy as np
@@ -122,6 +123,21 @@ def test_max_minutes_ends_the_run_with_a_checkpoint(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     assert "[train] max_minutes reached after iteration 1; saved model_0.pt" in res.stdout, res.stdout[-2000:]
     assert _saved_iterations(next((tmp_path / "confined_hier").iterdir())) == [0]
+
+
+def test_runs_started_in_the_same_second_get_their_own_folders(tmp_path, monkeypatch):
+    import train
+
+    class SameSecond(datetime):
+        @classmethod
+        def now(cls, tz=None):
+            return datetime(2026, 1, 1, 12, 0, 0)
+
+    monkeypatch.setattr(train, "datetime", SameSecond)
+    made = [train.make_run_dir(tmp_path, "confined_hier", "sweep") for _ in range(3)]
+    assert [d.name for d in made] == ["2026-01-01_12-00-00_sweep", "2026-01-01_12-00-00_sweep-1",
+                                      "2026-01-01_12-00-00_sweep-2"]
+    assert all(d.is_dir() and not any(d.iterdir()) for d in made)
 
 
 def test_compiled_training_saves_plain_checkpoints(tmp_path):
