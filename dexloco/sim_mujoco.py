@@ -26,6 +26,20 @@ from dexloco.sim import ContactOverflowError, StateViews, diverged
 _STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 _OVERFLOW_WARNINGS = (mujoco.mjtWarning.mjWARN_CONTACTFULL, mujoco.mjtWarning.mjWARN_CNSTRFULL)
 _SUPPORTED_FIELDS = {"body_mass", "geom_friction", "geom_solref", "actuator_gainprm", "actuator_biasprm"}
+_DEFAULT_LOG_FILE = "MUJOCO_LOG.TXT"
+
+
+def keep_mujoco_log_out_of_cwd() -> None:
+    """Send MuJoCo's warnings to the console only, unless the user has pointed its log file elsewhere.
+
+    An unstable world ("Nan, Inf or huge value in QVEL") is routine in RL: the env resets it and
+    counts it in ``Episode/nan_resets``. MuJoCo's default handler also appends each such line to
+    MUJOCO_LOG.TXT in whatever folder the script runs from, which litters the user's checkout.
+    """
+    config = mujoco.MjLogConfig.get()
+    if config.logto_file and config.logfile == _DEFAULT_LOG_FILE:
+        config.logto_file = False
+        config.set()
 
 
 def add_backend_sensors(spec: mujoco.MjSpec) -> list[str]:
@@ -58,6 +72,7 @@ class MujocoSim(StateViews):
         self.decimation = decimation
         self.device = torch.device("cpu")
         self.is_cuda = False
+        keep_mujoco_log_out_of_cwd()
         m = self.mj_model
         for other in models[1:]:
             if (other.nq, other.nv, other.ngeom, other.nmeshvert, other.nsensordata) != (

@@ -90,3 +90,32 @@ def test_backend_choice_is_checked():
     cfg.sim = dataclasses.replace(cfg.sim, backend="physx")  # a config built in code, past the override check
     with pytest.raises(ValueError, match="sim.backend must be one of"):
         registry.make_env("confined_hier", cfg=cfg, device="cpu")
+
+
+def test_unstable_world_is_flagged_without_a_log_file_in_cwd(both, tmp_path, monkeypatch):
+    c_sim = both[1]
+    monkeypatch.chdir(tmp_path)
+    _start([c_sim], standing_qpos(2, x=-1.75))
+    c_sim.qvel[1, 7] = float("inf")
+    c_sim.step()
+    assert c_sim.nan_worlds().tolist() == [False, True]
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+    _start([c_sim], standing_qpos(2, x=-1.75))
+    assert not c_sim.nan_worlds().any()
+
+
+def test_a_log_file_the_user_chose_is_kept(tmp_path):
+    import mujoco
+
+    from dexloco.sim_mujoco import keep_mujoco_log_out_of_cwd
+
+    before = mujoco.MjLogConfig.get()
+    mine = mujoco.MjLogConfig.get()
+    mine.logto_file, mine.logfile = True, str(tmp_path / "mine.txt")
+    mine.set()
+    try:
+        keep_mujoco_log_out_of_cwd()
+        after = mujoco.MjLogConfig.get()
+        assert after.logto_file and after.logfile == str(tmp_path / "mine.txt")
+    finally:
+        before.set()
