@@ -1,7 +1,7 @@
 """Replay a checkpoint: a video, a figure of the terrain with the trunk path, the trajectory.
 
     python play.py [checkpoint=PATH] [task=confined_hier] [num_envs=1] [level=hard] [seed=0] [steps=N]
-                   [device=cpu] [out=DIR] [video=true] [export=onnx]
+                   [device=cpu] [out=DIR] [video=true] [video_size=640x480] [video_every=2] [export=onnx]
 
 ``checkpoint`` is a model_<it>.pt or a run directory (its latest model_<it>.pt); without it,
 the policy shipped under pretrained/<task>/ (``task`` defaults to confined_hier). The env is
@@ -9,7 +9,8 @@ rebuilt from the run config saved in the checkpoint, on an unseen terrain (evalu
 without observation noise or domain randomisation. Writes to ``out`` (default:
 play/<checkpoint name>_<level>_s<seed> beside the checkpoint, under logs/play/<task>/ for a
 shipped one; never over an existing folder): ``trajectory.npz``, ``path.png`` and, where
-OpenGL is available, ``rollout.gif`` (see dexloco/render.py for MUJOCO_GL). ``export=onnx`` writes
+OpenGL is available, ``rollout.gif`` (see dexloco/render.py for MUJOCO_GL): ``video_size`` pixels,
+a frame every ``video_every`` policy steps, played back in real time. ``export=onnx`` writes
 ``policy.onnx`` and ``policy.json`` (observation layout and scales) instead of a rollout.
 """
 
@@ -35,7 +36,16 @@ from dexloco.config import to_dict
 from envs import terrain as T
 from rewards import terms
 
-OWNED = {"checkpoint", "task", "num_envs", "level", "seed", "steps", "device", "out", "video", "export"}
+OWNED = {"checkpoint", "task", "num_envs", "level", "seed", "steps", "device", "out", "video", "video_size",
+         "video_every", "export"}
+
+
+def parse_size(name: str, value: str) -> tuple[int, int]:
+    """``WxH`` in pixels, e.g. 640x480."""
+    w, sep, h = value.lower().partition("x")
+    if not (sep and w.isdigit() and h.isdigit() and int(w) >= 16 and int(h) >= 16):
+        raise UsageError(f"{name} must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 640x480; got {value!r}")
+    return int(w), int(h)
 
 
 def fresh_dir(path: Path) -> Path:
@@ -87,6 +97,8 @@ def main(argv: list[str]) -> int:
     video = own.get("video", "true").lower()
     if video not in ("true", "false"):
         raise UsageError(f"video must be true or false, got {video!r}")
+    video_size = parse_size("video_size", own.get("video_size", "640x480"))
+    video_every = parse_int("video_every", own.get("video_every", "2"), 1)
     out = Path(own["out"]) if "out" in own else None
     if out is not None:
         check_writable(out, "out", folder=True)
@@ -137,7 +149,8 @@ def main(argv: list[str]) -> int:
     if video == "true":
         from dexloco.render import NoGLError, render_gif
         try:
-            n = render_gif(base.terrain, 0, qpos_arr, np.array(local_goal), out / "rollout.gif")
+            n = render_gif(base.terrain, 0, qpos_arr, np.array(local_goal), out / "rollout.gif", every=video_every,
+                           frame_s=video_every * base.dt, size=video_size)
             print(f"[play] wrote {out / 'rollout.gif'} ({n} frames)")
         except NoGLError as exc:
             print(f"[play] video skipped: {exc}")

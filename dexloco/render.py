@@ -22,7 +22,7 @@ class NoGLError(RuntimeError):
     """No OpenGL context could be made for offscreen rendering."""
 
 
-def _scene(terrain: Terrain, env_id: int) -> mujoco.MjModel:
+def _scene(terrain: Terrain, env_id: int, size: tuple[int, int]) -> mujoco.MjModel:
     spec = single_world_spec(terrain, env_id)
     marker = spec.worldbody.add_body(name="local_goal", mocap=True)
     g = marker.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.04, 0, 0], rgba=[0.1, 0.9, 0.2, 0.9])
@@ -30,8 +30,7 @@ def _scene(terrain: Terrain, env_id: int) -> mujoco.MjModel:
     goal = spec.worldbody.add_body(name="goal", mocap=True, pos=[*terrain.goal_xy, 0.02])
     g = goal.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.1, 0.01, 0], rgba=[0.9, 0.1, 0.1, 0.8])
     g.contype = g.conaffinity = 0
-    spec.visual.global_.offwidth = 640
-    spec.visual.global_.offheight = 480
+    spec.visual.global_.offwidth, spec.visual.global_.offheight = size  # the renderer needs a buffer this large
     spec.visual.headlight.ambient = [0.45, 0.45, 0.45]
     spec.visual.headlight.diffuse = [0.7, 0.7, 0.7]
     spec.worldbody.add_light(pos=[0, 0, 0.48], dir=[0, 0, -1], diffuse=[0.6, 0.6, 0.6])
@@ -42,11 +41,12 @@ def _scene(terrain: Terrain, env_id: int) -> mujoco.MjModel:
 
 
 def render_gif(terrain: Terrain, env_id: int, qpos: np.ndarray, local_goal_xyz: np.ndarray, path: Path,
-               every: int = 2, fps: int = 25, size: tuple[int, int] = (640, 480)) -> int:
-    """Render frames of ``qpos`` (T, nq) with a camera tracking the trunk; write an animated GIF."""
+               every: int = 2, frame_s: float = 0.04, size: tuple[int, int] = (640, 480)) -> int:
+    """Render every ``every``-th row of ``qpos`` (T, nq), a camera tracking the trunk, into an animated
+    GIF showing each frame for ``frame_s`` seconds (``every`` × the policy step plays in real time)."""
     from PIL import Image
 
-    model = _scene(terrain, env_id)
+    model = _scene(terrain, env_id, size)
     data = mujoco.MjData(model)
     try:
         renderer = mujoco.Renderer(model, height=size[1], width=size[0])
@@ -63,7 +63,8 @@ def render_gif(terrain: Terrain, env_id: int, qpos: np.ndarray, local_goal_xyz: 
         mujoco.mj_forward(model, data)
         cam.lookat[:] = data.qpos[:3]
         renderer.update_scene(data, camera=cam)
-        frames.append(Image.fromarray(renderer.render()))
+        # a flat-shaded scene: 64 colours without dithering look the same and make the file a third smaller
+        frames.append(Image.fromarray(renderer.render()).quantize(colors=64, dither=Image.Dither.NONE))
     renderer.close()
-    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=round(1000 * frame_s), loop=0)
     return len(frames)

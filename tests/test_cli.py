@@ -167,7 +167,8 @@ def test_goal_curriculum_survives_resume(tmp_path):
 def test_play_writes_figure_and_trajectory(trained, tmp_path):
     _, run_dir, _ = trained
     out = tmp_path / "play"
-    res = run("play.py", f"checkpoint={run_dir / 'model_1.pt'}", "steps=30", f"out={out}", "level=medium")
+    res = run("play.py", f"checkpoint={run_dir / 'model_1.pt'}", "steps=30", f"out={out}", "level=medium",
+              "video_size=96x64", "video_every=5")
     assert res.returncode == 0, res.stderr[-2000:]
     traj = np.load(out / "trajectory.npz")
     assert traj["qpos"].shape[1] == 19 and len(traj["qpos"]) >= 1
@@ -175,7 +176,11 @@ def test_play_writes_figure_and_trajectory(trained, tmp_path):
     if "video skipped" in res.stdout:
         assert not (out / "rollout.gif").exists()
     else:
-        assert (out / "rollout.gif").stat().st_size > 1_000
+        from PIL import Image
+
+        gif = Image.open(out / "rollout.gif")
+        assert gif.size == (96, 64) and gif.n_frames == -(-len(traj["qpos"]) // 5)
+        assert gif.info["duration"] == 100  # 5 policy steps of 20 ms: real time
     again = run("play.py", f"checkpoint={run_dir / 'model_1.pt'}", "steps=5", f"out={out}", "video=false")
     assert again.returncode == 0 and (tmp_path / "play-1" / "trajectory.npz").is_file(), "earlier output kept"
 
@@ -464,6 +469,8 @@ def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
      "was trained on 'confined_hier', not 'confined_e2e' or 'confined_param'"),
     ("play.py", ["task=confined_hierr"], "unknown task 'confined_hierr' (did you mean 'confined_hier'?)"),
     ("play.py", ["level=hardest"], "level must be one of easy, medium, hard, got 'hardest'"),
+    ("play.py", ["video_size=640"], "video_size must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 640x480"),
+    ("play.py", ["video_every=0"], "video_every must be >= 1, got 0"),
     ("benchmark.py", ["tables="], "tables= needs at least one benchmark JSON"),
     ("benchmark.py", ["compare=a.json,b.json"], "compare writes Markdown: out must name a .md file"),
     ("benchmark.py", ["compare=a.json", "seed=1"], "compare= sets earlier results side by side and takes only out="),
