@@ -16,14 +16,13 @@ level name. Besides success, collisions and time to goal, each level reports the
 (furthest trunk x beyond the start, capped at the goal's x, m) of all its trials, and the
 collision count split by body group with the number of contacts that began, and how the failed
 trials ended: a fall (trunk too low or tilted, or a diverged simulation) or the time limit, with
-how far the timed-out ones had got. Success rate,
-collisions and contacts begun carry a standard error from resampling whole terrains (the
-trials of one terrain share its pyramids, so 10 of them are not 10 independent draws). Writes JSON and
-Markdown (``out``, default logs/benchmark/<time>/benchmark.json) and a bar chart PNG beside
-them: the paper's three tables (success, collisions, env steps), each of ours beside the
-paper's row. The env steps a run needed to converge are read from the
-progress.csv beside each checkpoint. A run directory given as checkpoint stands for its latest
-model_<it>.pt.
+how far the timed-out ones had got. Success rate, collisions and contacts begun carry a
+standard error from resampling whole terrains (the trials of one terrain share its pyramids, so
+10 of them are not 10 independent draws). Writes JSON and Markdown (``out``, default
+logs/benchmark/<time>/benchmark.json) and a bar chart PNG beside them: the paper's three tables
+(success, collisions, env steps), each of ours beside the paper's row. The env steps a run
+needed to converge are read from the progress.csv beside each checkpoint. A run directory given
+as checkpoint stands for its latest model_<it>.pt.
 
     python benchmark.py tables=A.json,B.json,C.json out=PATH.json
 
