@@ -9,6 +9,8 @@ anything is written.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import sys
@@ -310,7 +312,10 @@ def make_policy(env, run: RunConfig, checkpoint: dict, device: str, sample: bool
     or with ``sample`` a draw from it as in training."""
     from rsl_rl.runners import OnPolicyRunner
 
-    runner = OnPolicyRunner(env, run.train.to_rsl_rl(), log_dir=None, device=device)
+    # rsl-rl prints the observation sets and both networks as it builds them: 30 lines per
+    # checkpoint that training shows once and a replay or benchmark need not repeat
+    with contextlib.redirect_stdout(io.StringIO()):
+        runner = OnPolicyRunner(env, run.train.to_rsl_rl(), log_dir=None, device=device)
     load_weights(runner, checkpoint, f"the {run.task} checkpoint")
     policy = runner.get_inference_policy(device)
     if sample:

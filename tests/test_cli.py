@@ -170,6 +170,7 @@ def test_play_writes_figure_and_trajectory(trained, tmp_path):
     res = run("play.py", f"checkpoint={run_dir / 'model_1.pt'}", "steps=30", f"out={out}", "level=medium",
               "video_size=96x64", "video_every=5")
     assert res.returncode == 0, res.stderr[-2000:]
+    assert "Actor Model" not in res.stdout, "rsl-rl's network printout is training's, not a replay's"
     traj = np.load(out / "trajectory.npz")
     assert traj["qpos"].shape[1] == 19 and len(traj["qpos"]) >= 1
     assert (out / "path.png").stat().st_size > 10_000
