@@ -30,22 +30,14 @@ import torch
 from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry, robot
 from dexloco.cli import (UsageError, atomic_write_json, check_task, check_writable, eval_env_cfg, load_checkpoint,
-                         make_policy, parse_int, parse_kv, pick_device, resolve_checkpoint, run_main, shipped_policy,
-                         split_overrides)
+                         make_policy, parse_int, parse_kv, parse_size, pick_device, resolve_checkpoint, run_main,
+                         shipped_policy, split_overrides)
 from dexloco.config import to_dict
 from envs import terrain as T
 from rewards import terms
 
 OWNED = {"checkpoint", "task", "num_envs", "level", "seed", "steps", "device", "out", "video", "video_size",
          "video_every", "export"}
-
-
-def parse_size(name: str, value: str) -> tuple[int, int]:
-    """``WxH`` in pixels, e.g. 640x480."""
-    w, sep, h = value.lower().partition("x")
-    if not (sep and w.isdigit() and h.isdigit() and int(w) >= 16 and int(h) >= 16):
-        raise UsageError(f"{name} must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 640x480; got {value!r}")
-    return int(w), int(h)
 
 
 def fresh_dir(path: Path) -> Path:

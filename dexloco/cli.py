@@ -111,6 +111,14 @@ def parse_int(name: str, value: str, minimum: int | None = None) -> int:
     return out
 
 
+def parse_size(name: str, value: str) -> tuple[int, int]:
+    """``WIDTHxHEIGHT`` in pixels, e.g. 640x480."""
+    w, sep, h = value.lower().partition("x")
+    if not (sep and w.isdigit() and h.isdigit() and int(w) >= 16 and int(h) >= 16):
+        raise UsageError(f"{name} must be WIDTHxHEIGHT in pixels, each at least 16, e.g. 640x480; got {value!r}")
+    return int(w), int(h)
+
+
 def check_writable(path: Path, name: str, folder: bool = False) -> None:
     """Stop now, in one line, where writing ``path`` (a file; with ``folder``, a folder to create)
     would fail only after minutes of training or rollouts: the nearest folder that exists on its

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 
+import mujoco
 import numpy as np
 import pytest
 import torch
 
 from dexloco import registry, robot
 from dexloco.config import ConfigError
-from dexloco.sim_mujoco import build_mujoco_sim
+from dexloco.sim_mujoco import build_mujoco_sim, keep_mujoco_log_out_of_cwd
 from envs import tunnel
 from tests.conftest import one_pyramid_terrain, standing_qpos
 
@@ -105,10 +106,6 @@ def test_unstable_world_is_flagged_without_a_log_file_in_cwd(both, tmp_path, mon
 
 
 def test_a_log_file_the_user_chose_is_kept(tmp_path):
-    import mujoco
-
-    from dexloco.sim_mujoco import keep_mujoco_log_out_of_cwd
-
     before = mujoco.MjLogConfig.get()
     mine = mujoco.MjLogConfig.get()
     mine.logto_file, mine.logfile = True, str(tmp_path / "mine.txt")
