@@ -58,6 +58,7 @@ def test_train_writes_config_checkpoints_progress(trained):
     logs, run_dir, stdout = trained
     cfg = json.loads((run_dir / "config.json").read_text())
     assert cfg["task"] == "confined_hier" and cfg["env"]["num_envs"] == 8 and cfg["world_size"] == 1
+    assert "sized for a GPU" not in stdout, "the CPU note is for the GPU-sized default num_envs only"
     assert (run_dir / "model_1.pt").is_file()
     assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
     rows = (run_dir / "progress.csv").read_text().strip().splitlines()
