@@ -30,7 +30,7 @@ import torch
 from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry, robot
 from dexloco.cli import (UsageError, atomic_write_json, check_task, check_writable, eval_env_cfg, load_checkpoint,
-                         make_policy, parse_int, parse_kv, parse_size, pick_device, resolve_checkpoint, run_main,
+                         make_policy, parse_bool, parse_int, parse_kv, parse_size, pick_device, resolve_checkpoint, run_main,
                          shipped_policy, split_overrides)
 from dexloco.config import to_dict
 from envs import terrain as T
@@ -86,9 +86,7 @@ def main(argv: list[str]) -> int:
     export = own.get("export")
     if export not in (None, "onnx"):
         raise UsageError(f"export supports onnx only, got {export!r}")
-    video = own.get("video", "true").lower()
-    if video not in ("true", "false"):
-        raise UsageError(f"video must be true or false, got {video!r}")
+    video = parse_bool("video", own.get("video", "true"))
     video_size = parse_size("video_size", own.get("video_size", "640x480"))
     video_every = parse_int("video_every", own.get("video_every", "2"), 1)
     out = Path(own["out"]) if "out" in own else None
@@ -138,7 +136,7 @@ def main(argv: list[str]) -> int:
     T.draw(base.terrain, 0, out / "path.png", trunk_path=qpos_arr[:, :3])
     print(f"[play] {'success' if success0 else 'no success'} after {len(qpos) * base.dt:.2f} s, "
           f"{sum(collisions)} collision-steps; wrote {out / 'trajectory.npz'} and {out / 'path.png'}")
-    if video == "true":
+    if video:
         from dexloco.render import NoGLError, render_gif
         try:
             n = render_gif(base.terrain, 0, qpos_arr, np.array(local_goal), out / "rollout.gif", every=video_every,

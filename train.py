@@ -1,8 +1,8 @@
 """Train a dexloco task with rsl-rl's PPO.
 
-    python train.py task=confined_hier [num_envs=4096] [max_iterations=1500] [max_minutes=M] [seed=0] [device=cuda]
-                    [run_name=NAME] [resume=PATH|RUN_DIR] [log_root=logs] [section.field=value ...]
-                    [train.section.field=value ...]
+    python train.py task=confined_hier [num_envs=4000] [max_iterations=1500] [max_minutes=M] [seed=0] [device=cuda]
+                    [run_name=NAME] [resume=PATH|RUN_DIR] [log_root=logs] [print_config=true]
+                    [section.field=value ...] [train.section.field=value ...]
 
 Writes logs/<task>/<timestamp>[_<run_name>]/: config.json (the resolved env and train configs),
 tensorboard events, progress.csv (one row per iteration) and model_<it>.pt checkpoints, each
@@ -10,11 +10,13 @@ written atomically and carrying its run config. One progress line per iteration 
 ``max_minutes`` ends the run cleanly (with a checkpoint) once that much time has passed, and so
 does Ctrl-C, after the iteration under way (a second Ctrl-C quits at once); resume continues
 it: the env-step count, the goal curriculum and the earlier progress rows carry over.
-``resume=RUN_DIR`` takes that run's latest model_<it>.pt.
+``resume=RUN_DIR`` takes that run's latest model_<it>.pt. ``print_config=true`` prints the
+resolved run config (what config.json would hold) as JSON and exits, building and writing nothing.
 """
 
 from __future__ import annotations
 
+import json
 import shlex
 import signal
 import time
@@ -26,14 +28,15 @@ from rsl_rl.runners import OnPolicyRunner
 
 from dexloco import registry
 from dexloco.cli import (RunConfig, UsageError, atomic_torch_save, atomic_write_json, check_writable, load_checkpoint,
-                         load_weights, parse_int, parse_kv, pick_device, resolve_checkpoint, run_main,
+                         load_weights, parse_bool, parse_int, parse_kv, pick_device, resolve_checkpoint, run_main,
                          saved_env_steps, split_overrides)
 from dexloco.config import apply_overrides
 from dexloco.distributed import (RankSyncCheck, any_rank, context_from_env, init_cpu_group, leave_group, rank_device,
                                  rank_seeds)
 from dexloco.managers import GoalCurriculum, find_manager
 
-OWNED = {"task", "num_envs", "max_iterations", "max_minutes", "seed", "device", "run_name", "resume", "log_root"}
+OWNED = {"task", "num_envs", "max_iterations", "max_minutes", "seed", "device", "run_name", "resume", "log_root",
+         "print_config"}
 
 
 class StopEarly(Exception):
@@ -233,6 +236,9 @@ def main(argv: list[str]) -> int:
     train_cfg = apply_overrides(train_cfg, {"experiment_name": task, **train_over}, prefix="train.")
     command = "python train.py " + " ".join(shlex.quote(a) for a in argv)
     run = RunConfig(task, env_cfg, train_cfg, world_size=ctx.world_size, command=command)
+    if parse_bool("print_config", own.get("print_config", "false")):
+        print(json.dumps(run.to_json(), indent=2))
+        return 0
     if ctx.distributed:  # each rank its own terrains and noise; the saved config is rank 0's
         try:
             seed, terrain_seed = rank_seeds(env_cfg.seed, env_cfg.terrain.seed, ctx)

@@ -111,6 +111,12 @@ def parse_int(name: str, value: str, minimum: int | None = None) -> int:
     return out
 
 
+def parse_bool(name: str, value: str) -> bool:
+    if value.lower() not in ("true", "false"):
+        raise UsageError(f"{name} must be true or false, got {value!r}")
+    return value.lower() == "true"
+
+
 def parse_size(name: str, value: str) -> tuple[int, int]:
     """``WIDTHxHEIGHT`` in pixels, e.g. 640x480."""
     w, sep, h = value.lower().partition("x")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -16,6 +17,7 @@ import numpy as np
 import pytest
 import torch
 
+from dexloco import registry
 from dexloco.cli import shipped_checkpoint
 from dexloco.metrics import convergence_steps, read_progress
 from tests.conftest import ROOT
@@ -28,17 +30,18 @@ def run(script: str, *args: str, timeout: int = 600, cwd: Path = ROOT) -> subpro
                           timeout=timeout, cwd=cwd)
 
 
-def run_here(script: str, *args: str, capfd, monkeypatch) -> tuple[int, str]:
+def run_here(script: str, *args: str, capfd, monkeypatch) -> tuple[int, str, str]:
     """``script`` run as ``python script args`` would run it, but in this process, where the
-    imports are already paid for (about 8 s a process on two cores): its exit status and stderr,
-    read at the file descriptor, so that lines native code writes count too."""
+    imports are already paid for (about 8 s a process on two cores): its exit status, stdout and
+    stderr, read at the file descriptors, so that lines native code writes count too."""
     monkeypatch.chdir(ROOT)
     monkeypatch.setattr(sys, "argv", [str(ROOT / script), *args])
     monkeypatch.setenv("MUJOCO_GL", os.environ.get("MUJOCO_GL", "egl"))  # play.py sets it; undone after
     capfd.readouterr()
     with pytest.raises(SystemExit) as done:
         runpy.run_path(str(ROOT / script), run_name="__main__")
-    return done.value.code, capfd.readouterr().err
+    out, err = capfd.readouterr()
+    return done.value.code, out, err
 
 
 def tree(path: Path) -> set[str]:
@@ -486,12 +489,29 @@ def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capfd, monkeypatch, script, args, message):
     before = tree(tmp_path)
-    rc, err = run_here(script, *args, f"log_root={tmp_path}" if script == "train.py" else f"out={tmp_path / 'x.json'}",
+    rc, _, err = run_here(script, *args, f"log_root={tmp_path}" if script == "train.py" else f"out={tmp_path / 'x.json'}",
                        capfd=capfd, monkeypatch=monkeypatch)
     assert rc == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], err[-1500:]
     assert tree(tmp_path) == before
+
+
+def test_print_config_shows_the_resolved_run_and_writes_nothing(tmp_path, capfd, monkeypatch):
+    rc, out, err = run_here("train.py", "task=confined_e2e", "num_envs=64", "rewards.collision.weight=-2.5",
+                            "train.algorithm.learning_rate=3e-4", f"log_root={tmp_path}", "print_config=true",
+                            capfd=capfd, monkeypatch=monkeypatch)
+    assert rc == 0, err[-1500:]
+    run = json.loads(out)
+    assert run["task"] == "confined_e2e" and run["world_size"] == 1 and run["env"]["num_envs"] == 64
+    assert run["env"]["rewards"]["collision"]["weight"] == -2.5
+    assert run["train"]["algorithm"]["learning_rate"] == 3e-4
+    task_default = registry.get("confined_e2e").env_cfg()
+    assert run["env"]["rewards"]["goal"]["weight"] == task_default.rewards["goal"].weight
+    assert run["env"]["curriculum"] == json.loads(json.dumps(dataclasses.asdict(task_default.curriculum)))
+    assert not any(tmp_path.iterdir())
+    rc, _, err = run_here("train.py", "task=confined_e2e", "print_config=yes", capfd=capfd, monkeypatch=monkeypatch)
+    assert rc == 2 and "print_config must be true or false, got 'yes'" in err
 
 
 @pytest.mark.parametrize("script,args,message", [
@@ -522,7 +542,7 @@ def test_unwritable_outputs_stop_before_any_work(tmp_path, capfd, monkeypatch, s
     taken.write_text("a file where a folder is needed")
     folder.mkdir()
     before = tree(tmp_path)
-    rc, err = run_here(script, *(a.format(taken=taken, folder=folder) for a in args), capfd=capfd,
+    rc, _, err = run_here(script, *(a.format(taken=taken, folder=folder) for a in args), capfd=capfd,
                        monkeypatch=monkeypatch)
     lines = err.strip().splitlines()
     assert rc == 2 and len(lines) == 1, err[-1500:]
