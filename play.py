@@ -30,8 +30,8 @@ import torch
 from cfg.base import EVAL_SEED_OFFSET
 from dexloco import registry, robot
 from dexloco.cli import (UsageError, atomic_write_json, check_task, check_writable, eval_env_cfg, load_checkpoint,
-                         make_policy, parse_bool, parse_int, parse_kv, parse_size, pick_device, resolve_checkpoint, run_main,
-                         shipped_policy, split_overrides)
+                         make_policy, parse_bool, parse_int, parse_kv, parse_size, pick_device, resolve_checkpoint,
+                         run_main, shipped_policy, split_overrides)
 from dexloco.config import to_dict
 from envs import terrain as T
 from rewards import terms

@@ -489,8 +489,8 @@ def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capfd, monkeypatch, script, args, message):
     before = tree(tmp_path)
-    rc, _, err = run_here(script, *args, f"log_root={tmp_path}" if script == "train.py" else f"out={tmp_path / 'x.json'}",
-                       capfd=capfd, monkeypatch=monkeypatch)
+    where = f"log_root={tmp_path}" if script == "train.py" else f"out={tmp_path / 'x.json'}"
+    rc, _, err = run_here(script, *args, where, capfd=capfd, monkeypatch=monkeypatch)
     assert rc == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], err[-1500:]
