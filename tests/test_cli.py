@@ -44,6 +44,11 @@ def run_here(script: str, *args: str, capfd, monkeypatch) -> tuple[int, str, str
     return done.value.code, out, err
 
 
+def output_into(tmp_path: Path, script: str) -> str:
+    """The argument that sends ``script``'s output under ``tmp_path``, so a test sees anything it writes."""
+    return f"log_root={tmp_path}" if script == "train.py" else f"out={tmp_path / 'x.json'}"
+
+
 def tree(path: Path) -> set[str]:
     return {str(p.relative_to(path)) for p in path.rglob("*")} if path.exists() else set()
 
@@ -489,8 +494,7 @@ def test_benchmark_compare_pairs_the_same_terrains(tmp_path):
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capfd, monkeypatch, script, args, message):
     before = tree(tmp_path)
-    where = f"log_root={tmp_path}" if script == "train.py" else f"out={tmp_path / 'x.json'}"
-    rc, _, err = run_here(script, *args, where, capfd=capfd, monkeypatch=monkeypatch)
+    rc, _, err = run_here(script, *args, output_into(tmp_path, script), capfd=capfd, monkeypatch=monkeypatch)
     assert rc == 2
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and message in lines[0], err[-1500:]
@@ -522,7 +526,7 @@ def test_print_config_shows_the_resolved_run_and_writes_nothing(tmp_path, capfd,
 def test_bad_input_ends_a_fresh_process_with_one_line(tmp_path, script, args, message):
     """The same, as a user meets it: a new process, whose first Warp start (the first case builds
     the env's planner) and imports could write lines of their own."""
-    res = run(script, *args, f"log_root={tmp_path}" if script == "train.py" else f"out={tmp_path / 'x.json'}")
+    res = run(script, *args, output_into(tmp_path, script))
     lines = res.stderr.strip().splitlines()
     assert res.returncode == 2 and len(lines) == 1, res.stderr[-1500:]
     assert lines[0].startswith("error:") and message in lines[0], lines[0]
@@ -543,7 +547,7 @@ def test_unwritable_outputs_stop_before_any_work(tmp_path, capfd, monkeypatch, s
     folder.mkdir()
     before = tree(tmp_path)
     rc, _, err = run_here(script, *(a.format(taken=taken, folder=folder) for a in args), capfd=capfd,
-                       monkeypatch=monkeypatch)
+                          monkeypatch=monkeypatch)
     lines = err.strip().splitlines()
     assert rc == 2 and len(lines) == 1, err[-1500:]
     assert lines[0].startswith("error: ") and message.format(taken=taken, folder=folder) in lines[0], lines[0]
