@@ -116,6 +116,12 @@ def trailing_mean(values: np.ndarray, window: int) -> np.ndarray:
         np.arange(1, len(values) + 1), len(kernel))
 
 
+def segment_starts(wall_s: np.ndarray) -> np.ndarray:
+    """The rows of a progress.csv where each run segment begins: the first, and each resume's,
+    whose wall_s starts again below the row before."""
+    return np.concatenate([[0], np.flatnonzero(np.diff(wall_s) < 0) + 1])
+
+
 def read_progress(path: Path, warmup: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
     """(env_steps, success_rate) columns of a train.py progress.csv, or None if absent/empty.
 
@@ -134,8 +140,7 @@ def read_progress(path: Path, warmup: int = 0) -> tuple[np.ndarray, np.ndarray] 
     env_steps = np.array([float(r["env_steps"]) for r in rows])
     success = np.array([float(r["success_rate"]) for r in rows])
     wall = np.array([float(r["wall_s"]) for r in rows])
-    starts = np.concatenate([[0], np.flatnonzero(np.diff(wall) < 0) + 1])
-    for start in starts:
+    for start in segment_starts(wall):
         success[start:start + warmup] = np.nan
     return env_steps, success
 
