@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dexloco.metrics import segment_starts
+
 X_COLUMNS = ("env_steps", "wall_s")
 
 
@@ -54,15 +56,13 @@ def read_curve(label: str, path: Path, column: str) -> Curve:
             raise ValueError(f"{path}: no column {name!r}; is it a progress.csv from train.py?")
     try:
         env_steps, wall_s, values = ([float(r[name]) for r in rows] for name in (*X_COLUMNS, column))
-    except ValueError:
+    except (TypeError, ValueError):  # TypeError: a row cut short, its missing cells read None
         raise ValueError(f"{path}: a row of {', '.join((*X_COLUMNS, column))} is not a number") from None
     return Curve(label, env_steps, running_wall(wall_s), values)
 
 
 def running_wall(wall_s: list[float]) -> list[float]:
     """Seconds since the first segment began: each resume's wall_s starts again from zero."""
-    from dexloco.metrics import segment_starts
-
     wall = np.asarray(wall_s, dtype=float)
     out = wall.copy()
     for start in segment_starts(wall)[1:]:

@@ -51,10 +51,17 @@ def _not_csv(d: Path) -> Path:
     return d / "other.json"
 
 
+def _cut_short(d: Path) -> Path:
+    path = write_progress(d / "p.csv", [(1e6, 60, 0.1)])
+    path.write_text(path.read_text() + "1,2000000\n")  # a run killed mid-write
+    return path
+
+
 @pytest.mark.parametrize("make, extra, message", [
     (lambda d: d / "absent.csv", [], "no such file"),
     (_empty, [], "no rows"),
     (_not_csv, [], "no column 'env_steps'"),
+    (_cut_short, [], "is not a number"),
     (lambda d: write_progress(d / "p.csv", [(1e6, 60, 0.1)]), ["--column", "goal_rate"], "no column 'goal_rate'"),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, make, extra, message):
