@@ -24,6 +24,7 @@ from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 
+import torch
 from rsl_rl.runners import OnPolicyRunner
 
 from dexloco import registry
@@ -252,6 +253,10 @@ def main(argv: list[str]) -> int:
     if ctx.is_main:
         check_writable(log_root / task / "<time>", "log_root", folder=True)
     env = registry.make_env(task, cfg=env_cfg, device=device)  # fails before anything is written
+    # rsl-rl draws the networks' initial weights, the action noise and the minibatch order from
+    # torch's global generator, which torch 2.13 seeds afresh in every process: seeded here, one
+    # command trains the same weights twice on CPU (each rank from its own sampling seed)
+    torch.manual_seed(env_cfg.seed)
     runner = CheckpointingRunner(env, train_cfg.to_rsl_rl(), None, device, run)
     if checkpoint is not None:  # a checkpoint of other shapes fails here, before the run's folder is made
         load_weights(runner, checkpoint, resume)

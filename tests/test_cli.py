@@ -98,6 +98,19 @@ def test_resume_continues(trained, tmp_path):
     assert [(int(r[0]), int(r[1])) for r in rows] == [(0, 64), (1, 128), (2, 160)], "the curve keeps its history"
 
 
+def test_one_command_trains_the_same_weights_twice(trained, tmp_path):
+    """``seed`` fixes the networks' initial weights, the action noise and the minibatch order
+    as well as the env's draws: the fixture's command again gives its checkpoint bit for bit."""
+    _, run_dir, _ = trained
+    res = run("train.py", "task=confined_hier", "max_iterations=2", f"log_root={tmp_path}", *SMALL)
+    assert res.returncode == 0, res.stderr[-2000:]
+    first = torch.load(run_dir / "model_1.pt", weights_only=False)
+    again = torch.load(next((tmp_path / "confined_hier").iterdir()) / "model_1.pt", weights_only=False)
+    for net in ("actor_state_dict", "critic_state_dict"):
+        assert first[net].keys() == again[net].keys()
+        assert all(torch.equal(first[net][k], again[net][k]) for k in first[net]), net
+
+
 def _saved_iterations(run_dir: Path) -> list[int]:
     return sorted(int(p.stem.split("_")[1]) for p in run_dir.glob("model_*.pt"))
 
