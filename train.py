@@ -290,7 +290,7 @@ def main(argv: list[str]) -> int:
         f"of {steps_per_it:,} env steps; writing {run_dir}", flush=True)
     if device == "cpu" and checkpoint is None and "num_envs" not in own:
         say("[train] note: the defaults are sized for a GPU; on a few CPU cores the README's 'Learning on 2 cores "
-            "in under an hour' settings reached 46-81 % success on easy terrain within the hour")
+            "in under an hour' settings reached 83-93 % success on easy terrain within the hour")
     try:
         with ctrl_c:
             runner.learn(train_cfg.max_iterations)
