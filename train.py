@@ -1,8 +1,8 @@
 """Train a dexloco task with rsl-rl's PPO.
 
     python train.py task=confined_hier [num_envs=4000] [max_iterations=1500] [max_minutes=M] [seed=0] [device=cuda]
-                    [run_name=NAME] [resume=PATH|RUN_DIR] [log_root=logs] [print_config=true]
-                    [section.field=value ...] [train.section.field=value ...]
+                    [run_name=NAME] [resume=PATH|RUN_DIR] [init_at_random_ep_len=BOOL] [log_root=logs]
+                    [print_config=true] [section.field=value ...] [train.section.field=value ...]
 
 Writes logs/<task>/<timestamp>[_<run_name>]/: config.json (the resolved env and train configs),
 tensorboard events, progress.csv (one row per iteration) and model_<it>.pt checkpoints, each
@@ -10,7 +10,10 @@ written atomically and carrying its run config. One progress line per iteration 
 ``max_minutes`` ends the run cleanly (with a checkpoint) once that much time has passed, and so
 does Ctrl-C, after the iteration under way (a second Ctrl-C quits at once); resume continues
 it: the env-step count, the goal curriculum and the earlier progress rows carry over.
-``resume=RUN_DIR`` takes that run's latest model_<it>.pt. ``print_config=true`` prints the
+``resume=RUN_DIR`` takes that run's latest model_<it>.pt. ``init_at_random_ep_len`` (rsl-rl's
+name; true by default on a resume, false on a fresh start) starts each env at a random point of its
+first episode, so that time-outs do not come in step; those shortened episodes are not counted in
+the episode statistics (envs.confined.ConfinedEnv.randomise_episode_ages). ``print_config=true`` prints the
 resolved run config (what config.json would hold) as JSON and exits, building and writing nothing.
 """
 
@@ -37,7 +40,7 @@ from dexloco.distributed import (RankSyncCheck, any_rank, context_from_env, init
 from dexloco.managers import GoalCurriculum, find_manager
 
 OWNED = {"task", "num_envs", "max_iterations", "max_minutes", "seed", "device", "run_name", "resume", "log_root",
-         "print_config"}
+         "print_config", "init_at_random_ep_len"}
 
 
 class StopEarly(Exception):
@@ -233,6 +236,8 @@ def main(argv: list[str]) -> int:
             raise UsageError("max_minutes must be positive")
     if "run_name" in own:
         train_over["run_name"] = own["run_name"]
+    # a resumed run starts every env at once with a policy that seldom falls, and stays in step
+    random_ages = parse_bool("init_at_random_ep_len", own.get("init_at_random_ep_len", str(resume is not None)))
     env_cfg = apply_overrides(env_cfg, env_over)
     train_cfg = apply_overrides(train_cfg, {"experiment_name": task, **train_over}, prefix="train.")
     command = "python train.py " + " ".join(shlex.quote(a) for a in argv)
@@ -291,6 +296,10 @@ def main(argv: list[str]) -> int:
     if device == "cpu" and checkpoint is None and "num_envs" not in own:
         say("[train] note: the defaults are sized for a GPU; on a few CPU cores the README's 'Learning on 2 cores "
             "in under an hour' settings reached 83-93 % success on easy terrain within the hour")
+    if random_ages:
+        env.unwrapped.randomise_episode_ages()
+        say("[train] init_at_random_ep_len: every env starts at a random point of its first episode; "
+            "those shortened episodes are not counted in the episode statistics")
     try:
         with ctrl_c:
             runner.learn(train_cfg.max_iterations)

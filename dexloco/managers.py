@@ -155,7 +155,7 @@ class GoalCurriculum(EnvWrapper):
 
     def _on_reset(self, env, mask: torch.Tensor) -> None:
         if env.common_step_counter > 0:  # the initial reset ends no episode
-            self.update(mask, env.success)
+            self.update(mask & ~env.shortened_episode, env.success)
         self._place_goals(env, mask)
 
     def update(self, finished: torch.Tensor, success: torch.Tensor) -> None:

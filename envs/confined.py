@@ -141,6 +141,8 @@ class ConfinedEnv(VecEnv):
         self.soft_joint_limits = torch.stack([mid - 0.9 * half, mid + 0.9 * half], 1)[None].expand(n, -1, -1)
         self.joint_offset = torch.zeros(n, 12, device=dev)  # calibration error, set by domain randomisation
         self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
+        # episodes started part-way by randomise_episode_ages: left out of the statistics
+        self.shortened_episode = torch.zeros(n, dtype=torch.bool, device=dev)
         self.actions = torch.zeros(n, 12, device=dev)
         self.last_actions = torch.zeros(n, 12, device=dev)
         self._last_joint_vel = torch.zeros(n, 12, device=dev)
@@ -281,18 +283,33 @@ class ConfinedEnv(VecEnv):
         self.episode_length_buf = torch.where(mask, torch.zeros_like(self.episode_length_buf), self.episode_length_buf)
         for hook in self.reset_hooks:
             hook(self, mask)
+        self.shortened_episode.logical_and_(~mask)  # in place: a graphed step holds this tensor
         self._update_state(with_contacts=False)
         self.command_manager.reset(self, mask)
+
+    def randomise_episode_ages(self) -> None:
+        """Move every env to a random point of its current episode, uniform over the time limit,
+        as rsl-rl's ``init_at_random_ep_len`` does, so that the envs' time-outs do not come all at
+        once: after a resume every env starts together, and a policy that rarely falls kept them
+        in step, the training success rate dipping once per episode length for about eight of
+        them (docs/experiments.md, seventy-sixth session). Written in place (a graphed step
+        holds the buffer); drawn from the env's seeded generator. The episodes this shortens end
+        early by time-out, not by the policy's doing: they are left out of the episode statistics
+        and the goal curriculum (rsl-rl still learns from their steps, a time-out bootstrapped)."""
+        ages = torch.randint(self.max_episode_length, (self.num_envs,), device=self.device, generator=self.generator)
+        self.episode_length_buf.copy_(ages)
+        self.shortened_episode.fill_(True)
 
     def _episode_log(self, done: torch.Tensor, fell: torch.Tensor, nan: torch.Tensor) -> dict[str, torch.Tensor]:
         values = {f"Episode_Reward/{name}": sums for name, sums in self.reward_manager.pop_episode_sums(done).items()}
         success = self.success.float()
         values.update({"Episode/return": self._episode_return, "Episode/success_rate": success,
                        "Episode/fall_rate": fell.float(), "Episode/length_s": self.episode_length_buf.float() * self.dt})
-        masks = {name: done for name in values}
+        counted = done & ~self.shortened_episode
+        masks = {name: counted for name in values}
         for k, level in enumerate(T.LEVELS):
             values[f"Episode/success_rate_{level}"] = success
-            masks[f"Episode/success_rate_{level}"] = done & (self.level_ids == k)
+            masks[f"Episode/success_rate_{level}"] = counted & (self.level_ids == k)
         self.episode_stats.update(values, masks)
         self._episode_return.masked_fill_(done, 0.0)
         self.nan_resets += nan.sum()

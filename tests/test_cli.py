@@ -88,6 +88,9 @@ def test_resume_continues(trained, tmp_path):
               "num_envs=4", f"log_root={tmp_path}")
     assert res.returncode == 0, res.stderr[-2000:]
     assert "using its latest, model_1.pt" in res.stderr and f"resumed from {run_dir / 'model_1.pt'}" in res.stdout
+    # every env starts at once on a resume: their first episodes are spread out, as legged_gym's
+    assert "init_at_random_ep_len: every env starts at a random point" in res.stdout
+    assert "init_at_random_ep_len" not in trained[2], "a fresh run starts its episodes together, as rsl-rl's default"
     new_dir = next((tmp_path / "confined_hier").iterdir())
     assert (new_dir / "model_2.pt").is_file(), sorted(p.name for p in new_dir.iterdir())
     cfg = json.loads((new_dir / "config.json").read_text())
@@ -529,6 +532,9 @@ def test_print_config_shows_the_resolved_run_and_writes_nothing(tmp_path, capfd,
     assert not any(tmp_path.iterdir())
     rc, _, err = run_here("train.py", "task=confined_e2e", "print_config=yes", capfd=capfd, monkeypatch=monkeypatch)
     assert rc == 2 and "print_config must be true or false, got 'yes'" in err
+    rc, _, err = run_here("train.py", "task=confined_e2e", "init_at_random_ep_len=1", "print_config=true",
+                          capfd=capfd, monkeypatch=monkeypatch)
+    assert rc == 2 and "init_at_random_ep_len must be true or false, got '1'" in err
 
 
 @pytest.mark.parametrize("script,args,message", [

@@ -95,6 +95,27 @@ def test_time_out_is_not_a_failure(hier_env):
     assert base.max_episode_length == 1000  # 20 s at 50 Hz
 
 
+def test_random_episode_ages_are_spread_and_left_out_of_the_statistics(hier_env):
+    base = hier_env.unwrapped
+    hier_env.step(torch.zeros(8, 12))  # the statistics know their figures after one step
+    stats = base.episode_stats
+    success = stats.names.index("Episode/success_rate")
+    base.randomise_episode_ages()
+    ages = base.episode_length_buf.clone()
+    assert ((ages >= 0) & (ages < base.max_episode_length)).all() and ages.unique().numel() > 1
+    assert base.shortened_episode.all()
+    base.episode_length_buf.copy_(torch.tensor([base.max_episode_length - 1] + [0] * 7))
+    counted = stats._counts.clone()
+    _, _, done, extras = hier_env.step(torch.zeros(8, 12))
+    assert done[0] and extras["time_outs"][0] and not done[1:].any()
+    assert torch.equal(stats._counts, counted), "a shortened episode's time-out is not the policy's"
+    assert base.shortened_episode.tolist() == [False] + [True] * 7, "the next episode is a whole one"
+    base.episode_length_buf[0] = base.max_episode_length - 1
+    hier_env.step(torch.zeros(8, 12))
+    assert stats._counts[success] == counted[success] + 1
+    base.shortened_episode.fill_(False)
+
+
 def test_success_terminates(hier_env):
     base = hier_env.unwrapped
     q = base.sim.qpos.clone()
@@ -145,6 +166,15 @@ def test_goal_curriculum_rule():
         assert lagging.distance.item() == pytest.approx(0.6), f"promoted after {k} successes"
         lagging.update(one, torch.tensor([True]))
     assert lagging.distance.item() == pytest.approx(0.8)
+    # an episode that randomise_episode_ages shortened says nothing about the distance
+    base = lagging.unwrapped
+    base.randomise_episode_ages()
+    base.common_step_counter, base.success[:] = 1, True
+    lagging._on_reset(base, one)
+    assert lagging.episodes.item() == 0.0
+    base.shortened_episode.fill_(False)
+    lagging._on_reset(base, one)
+    assert lagging.episodes.item() == 1.0 and lagging.successes.item() == 1.0
     with pytest.raises(ValueError, match="curriculum.window must be >= curriculum.min_episodes"):
         registry.make_env("confined_e2e", 1, "cpu", **{"curriculum.window": 2})
 
