@@ -1,13 +1,14 @@
 """Training curves of several runs side by side, from their progress.csv files.
 
     python -m dexloco.curves "seed 0=logs/confined_hier/<run>/progress.csv" other/progress.csv \
-        --out curves.png [--target 0.5] [--column success_rate]
+        --out curves.png [--target 0.5] [--column success_rate] [--after-steps 67.2e6]
 
 Each curve is ``LABEL=PATH`` or a bare ``PATH`` (labelled by its run folder). The figure has two
 panels, the column against env steps and against wall-clock minutes: the first compares how
 much a run learns per sample, the second what a machine gets done in an hour. A resumed run's
 progress.csv carries its earlier segments, so its curve starts at the run's first iteration and
 its minutes add up over the segments (start-up and the gaps between them left out).
+``--after-steps N`` keeps only the rows after N env steps: a resumed segment seen close up.
 """
 
 from __future__ import annotations
@@ -59,6 +60,15 @@ def read_curve(label: str, path: Path, column: str) -> Curve:
     except (TypeError, ValueError):  # TypeError: a row cut short, its missing cells read None
         raise ValueError(f"{path}: a row of {', '.join((*X_COLUMNS, column))} is not a number") from None
     return Curve(label, env_steps, running_wall(wall_s), values)
+
+
+def after_steps(curve: Curve, env_steps: float) -> Curve:
+    """The rows trained past ``env_steps``; minutes still count from the run's first segment."""
+    keep = [k for k, steps in enumerate(curve.env_steps) if steps > env_steps]
+    if not keep:
+        raise ValueError(f"{curve.label}: no row after {env_steps:,.0f} env steps (its last: "
+                         f"{curve.env_steps[-1]:,.0f})")
+    return Curve(curve.label, *([column[k] for k in keep] for column in (curve.env_steps, curve.wall_s, curve.values)))
 
 
 def running_wall(wall_s: list[float]) -> list[float]:
@@ -126,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="the figure to write (.png, .pdf or .svg)")
     parser.add_argument("--column", default="success_rate", help="the progress.csv column to plot")
     parser.add_argument("--target", type=float, help="draw this level and report when each run first reaches it")
+    parser.add_argument("--after-steps", type=float, metavar="N", help="plot only the rows after N env steps")
     args = parser.parse_args(argv)
     out = Path(args.out)
     if out.suffix.lower() not in (".png", ".pdf", ".svg"):
@@ -135,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         check_writable(out, "--out")
         curves = [read_curve(*parse_spec(spec), args.column) for spec in args.curves]
+        if args.after_steps is not None:
+            curves = [after_steps(c, args.after_steps) for c in curves]
     except (UsageError, ValueError) as exc:
         parser.error(str(exc))
     plot(curves, out, args.column, args.target)

@@ -41,6 +41,19 @@ def test_resumed_minutes_add_up(tmp_path):
     assert curves.first_reaching(curve, 0.5) == (4e6, 190)
 
 
+def test_after_steps_keeps_a_resumed_segment(tmp_path, capsys):
+    path = write_progress(tmp_path / "r" / "progress.csv",
+                          [(1e6, 50, 0.0), (2e6, 100, 0.2), (3e6, 40, 0.9), (4e6, 90, 0.6)])
+    out = tmp_path / "resumed.png"
+    assert curves.main([str(path), "--after-steps", "2e6", "--target", "0.5", "--out", str(out)]) == 0
+    assert "| r | 2 | 4.0 M | 3.2 | 0.600 | 3.0 M, 2.3 |" in capsys.readouterr().out  # minutes from the first segment
+    with pytest.raises(SystemExit) as exc:
+        curves.main([str(path), "--after-steps", "4e6", "--out", str(tmp_path / "none.png")])
+    assert exc.value.code == 2
+    assert "r: no row after 4,000,000 env steps (its last: 4,000,000)" in capsys.readouterr().err
+    assert not (tmp_path / "none.png").exists()
+
+
 def _empty(d: Path) -> Path:
     (d / "empty.csv").write_text(",".join(HEADER) + "\n")
     return d / "empty.csv"
