@@ -530,6 +530,12 @@ def test_print_config_shows_the_resolved_run_and_writes_nothing(tmp_path, capfd,
     assert run["env"]["rewards"]["goal"]["weight"] == task_default.rewards["goal"].weight
     assert run["env"]["curriculum"] == json.loads(json.dumps(dataclasses.asdict(task_default.curriculum)))
     assert not any(tmp_path.iterdir())
+    # a resume trains on with the run config saved in its checkpoint, not with today's task defaults
+    rc, out, err = run_here("train.py", "task=confined_hier", f"resume={shipped_checkpoint('confined_hier')}",
+                            "print_config=true", capfd=capfd, monkeypatch=monkeypatch)
+    assert rc == 0, err[-1500:]
+    assert json.loads(out)["train"]["algorithm"]["desired_kl"] == 0.01
+    assert registry.make_train_cfg("confined_hier")["algorithm"]["desired_kl"] == 0.02
     rc, _, err = run_here("train.py", "task=confined_e2e", "print_config=yes", capfd=capfd, monkeypatch=monkeypatch)
     assert rc == 2 and "print_config must be true or false, got 'yes'" in err
     rc, _, err = run_here("train.py", "task=confined_e2e", "init_at_random_ep_len=1", "print_config=true",

@@ -414,6 +414,9 @@ def test_registry():
     train = registry.make_train_cfg("confined_hier")
     assert train["algorithm"]["learning_rate"] == 1e-3 and train["num_steps_per_env"] == 24
     assert train["obs_groups"] == {"actor": ["policy"], "critic": ["critic"]}
+    kl = {task: registry.make_train_cfg(task)["algorithm"]["desired_kl"] for task in TASKS}
+    assert kl == {"confined_e2e": 0.01, "confined_hier": 0.02, "confined_param": 0.01}, "only hier's was measured"
+    assert registry.make_train_cfg("confined_hier", {"algorithm.desired_kl": 0.01})["algorithm"]["desired_kl"] == 0.01
     assert registry.make_env_cfg("confined_e2e").curriculum.enabled
     assert registry.make_env_cfg("confined_param").commands.mode == "skills"
 
