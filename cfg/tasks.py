@@ -81,8 +81,8 @@ def _train_cfg(name: str, iterations: int, desired_kl: float | None = None):
 
 register("confined_e2e", ConfinedEnv, e2e_env_cfg, _train_cfg("confined_e2e", 6000))
 # KL target doubled (authors: 0.01): at 0.01 the adaptive schedule held the learning rate low, and
-# training success rose later in 4 of 4 seed-paired draws on one H200 and in all four 2-core draws
-# against all six at 0.02 (docs/experiments.md, seventy-first to seventy-eighth sessions); 0.04
-# did worse on 2 cores. Not measured on the other two tasks, which keep 0.01.
+# training success rose later than at 0.02 in 4 of 4 seed pairs on one H200, and on 2 cores in all
+# four draws at 0.01 than in any of six at 0.02 (docs/experiments.md, seventy-first to
+# seventy-eighth sessions); 0.04 did worse on 2 cores. The other two tasks, unmeasured, keep 0.01.
 register("confined_hier", ConfinedEnv, hier_env_cfg, _train_cfg("confined_hier", 1500, desired_kl=0.02))
 register("confined_param", ConfinedEnv, param_env_cfg, _train_cfg("confined_param", 1500))
