@@ -83,6 +83,9 @@ register("confined_e2e", ConfinedEnv, e2e_env_cfg, _train_cfg("confined_e2e", 60
 # KL target doubled (authors: 0.01): at 0.01 the adaptive schedule held the learning rate low, and
 # training success rose later than at 0.02 in 4 of 4 seed pairs on one H200, and on 2 cores in all
 # four draws at 0.01 than in any of six at 0.02 (docs/experiments.md, seventy-first to
-# seventy-eighth sessions); 0.04 did worse on 2 cores. The other two tasks, unmeasured, keep 0.01.
+# seventy-eighth sessions); 0.04 did worse on 2 cores. confined_e2e keeps 0.01: at 0.02 on 2 cores its
+# curriculum moved out sooner in both seeds, but its policy std doubled, to 1, and with the mean
+# actions the benchmark takes one seed did better, the other worse (eightieth session).
+# confined_param, unmeasured, keeps 0.01 too.
 register("confined_hier", ConfinedEnv, hier_env_cfg, _train_cfg("confined_hier", 1500, desired_kl=0.02))
 register("confined_param", ConfinedEnv, param_env_cfg, _train_cfg("confined_param", 1500))
