@@ -3,7 +3,9 @@
     python results/cpu_e2e_kl/summ.py
 """
 import csv, json, statistics
-D = "/work/main/results/cpu_e2e_kl"
+from pathlib import Path
+
+D = Path(__file__).parent  # the folder this script and its inputs live in
 RUNS = [("0", "0.01", "A", "kl01_s0"), ("0", "0.02", "B", "kl02_s0"), ("1", "0.01", "A1", "kl01_s1"), ("1", "0.02", "B1", "kl02_s1")]
 def bench(name, arm):
     try: d = json.load(open(f"{D}/{name}.json"))
