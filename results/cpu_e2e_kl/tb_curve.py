@@ -1,5 +1,6 @@
 """A run's progress.csv with the goal curriculum's distance, the learning rate, the episode length
-and the policy's mean std per iteration added from its tensorboard events (eightieth session).
+and the policy's mean std per iteration added from its tensorboard events (eightieth session;
+the goal distance only where the task has a curriculum).
 
     python results/cpu_e2e_kl/tb_curve.py RUN_DIR OUT.csv
 """
@@ -17,6 +18,6 @@ progress = {int(r["iteration"]): r for r in csv.DictReader((run / "progress.csv"
 with out.open("w") as f:
     w = csv.writer(f); w.writerow(["iteration", "env_steps", "wall_s", "success_rate", *cols])
     for it, r in sorted(progress.items()):
-        if it not in cols["goal_distance"]:  # a run stopped by Ctrl-C: its last iteration's scalars unwritten
+        if it not in cols["policy_std"]:  # a run stopped by Ctrl-C: its last iteration's scalars unwritten
             continue
         w.writerow([it, r["env_steps"], r["wall_s"], r["success_rate"], *(f"{cols[k].get(it, float('nan')):.5g}" for k in cols)])

@@ -1,0 +1,87 @@
+"""Per-iteration curves of the two runs from their train logs (rsl-rl's block per iteration),
+written as curves_kl0X_s0.csv, a table of chosen iterations on stdout, and curves.png.
+
+    python results/gpu_e2e_kl/curves.py
+"""
+
+from __future__ import annotations
+
+import csv
+import lzma
+import re
+import statistics
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+FIELDS = {  # the rsl-rl block's label -> our column
+    "Learning rate": "learning_rate",
+    "Mean policy std": "policy_std",
+    "Episode/success_rate": "train_success",
+    "Episode_Reward/collision": "collision_reward",
+    "Episode/length_s": "episode_s",
+    "Curriculum/goal_distance": "goal_distance_m",
+    "Curriculum/at_final_goal": "at_final_goal",
+}
+ROW = re.compile(r"^\s*(.+?):\s+(-?[\d.]+(?:e-?\d+)?)\s*$")
+HEADER = re.compile(r"Learning iteration (\d+)/\d+")
+ITERATION = re.compile(r"^\[train\] it (\d+)/\d+\s+env_steps ([\d,]+)")
+
+
+def parse(log: Path) -> list[dict[str, float]]:
+    """One row per iteration: the block under rsl-rl's `Learning iteration N` header, and the
+    env steps of our `[train] it N+1` line."""
+    blocks: dict[int, dict[str, float]] = {}
+    steps: dict[int, int] = {}
+    it = None
+    for line in lzma.open(log, "rt"):
+        if (m := HEADER.search(line)):
+            it = int(m[1])
+            blocks[it] = {}
+        elif (m := ITERATION.match(line)):
+            steps[int(m[1]) - 1] = int(m[2].replace(",", ""))
+        elif it is not None and (m := ROW.match(line)) and m[1] in FIELDS:
+            blocks[it][FIELDS[m[1]]] = float(m[2])
+    return [{"iteration": i, "env_steps": steps[i], **blocks[i]} for i in sorted(blocks) if i in steps]
+
+
+def main() -> None:
+    runs = {kl: parse(HERE / f"train_e2e_kl{kl[2:]}_s0.log.xz") for kl in ("0.01", "0.02")}
+    for kl, rows in runs.items():
+        with open(HERE / f"curves_kl{kl[2:]}_s0.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, ["iteration", "env_steps", *FIELDS.values()])
+            w.writeheader()
+            w.writerows(rows)
+    print("| KL target | iteration (M steps) | goal distance (m) | policy std "
+          "| learning rate (median of the 100 iterations before) | training success | collision reward |\n"
+          "| --- | --- | --- | --- | --- | --- | --- |")
+    for kl, rows in runs.items():
+        for it in (100, 200, 300, 400, 500, 658, 800, 1023):  # the last of each segment logs no block
+            r = next((r for r in rows if r["iteration"] == it), None)
+            if r is None or "policy_std" not in r:
+                continue
+            lr = statistics.median(q["learning_rate"] for q in rows if it - 100 < q["iteration"] <= it)
+            print(f"| {kl} | {it} ({r['env_steps'] / 1e6:.1f}) | {r['goal_distance_m']:.2f} | {r['policy_std']:.2f} "
+                  f"| {lr:.1e} | {100 * r['train_success']:.0f} % | {r['collision_reward']:.1f} |")
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for kl, rows in runs.items():
+        rows = [r for r in rows if "policy_std" in r]
+        x = [r["env_steps"] / 1e6 for r in rows]
+        for ax, key in zip(axes, ("goal_distance_m", "policy_std", "learning_rate")):
+            ax.plot(x, [r[key] for r in rows], label=f"desired_kl {kl}")
+            ax.set_title(key.replace("_", " "))
+            ax.set_xlabel("env steps (M)")
+    axes[2].set_yscale("log")
+    axes[0].legend()
+    fig.suptitle("confined_e2e from scratch, 4096 envs, seed 0, one H200")
+    fig.tight_layout()
+    fig.savefig(HERE / "curves.png", dpi=110)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,37 @@
+# confined_e2e from scratch on one card at 4096 envs: does desired_kl 0.02 beat the authors' 0.01
+# at GPU batch, as it did for confined_hier? Trains one run per KL in $KLS side by side on the card
+# (seed $SEED, IT iterations, checkpoints every 50; a later call with the same IT does nothing, a
+# larger IT resumes each run from its last checkpoint), each cut with a checkpoint after MIN minutes
+# of training (a cold Warp cache adds ~190 s of compiling first). Then benchmarks, if BENCH=1,
+# checkpoints CKS of every run on the paper's 3000 trials.
+set -u
+export PYTHONPATH=/tmp/site:$PWD
+R=/tmp/runs; L=/tmp/logs; mkdir -p $L; t0=$(date +%s); IT=${IT:-800}; SEED=${SEED:-0}
+nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
+last_ck() { ls $1/model_*.pt 2>/dev/null | awk -F'model_' '{print $NF + 0, $0}' | sort -n | tail -1 | cut -d' ' -f2; }
+for kl in ${KLS:-0.01 0.02}; do
+  name=e2e_kl${kl#0.}_s$SEED; d=$(ls -d $R/confined_e2e/*_$name* 2>/dev/null | tail -1)  # the latest segment
+  args="task=confined_e2e num_envs=4096 device=cuda log_root=$R seed=$SEED max_minutes=${MIN:-6}"
+  if [ -z "$d" ]; then args="$args run_name=$name train.algorithm.desired_kl=$kl max_iterations=$IT"
+  else ck=$(last_ck $d); n=${ck##*_}; n=${n%.pt}; [ $(( n + 1 )) -ge $IT ] && continue
+    args="$args run_name=${name}_r$n resume=$ck max_iterations=$(( IT - n - 1 ))"; fi
+  python train.py $args > $L/train_$name.log 2>&1 &
+done
+wait
+for kl in ${KLS:-0.01 0.02}; do
+  name=e2e_kl${kl#0.}_s$SEED
+  grep -E "^\[train\] (task|done|stop)|Error|Traceback" $L/train_$name.log | tail -3
+  d=$(ls -d $R/confined_e2e/*_${name}* | tail -1); cp $d/progress.csv $OUT/progress_$name.csv  # the whole history
+  ck=$(last_ck $d); cp $ck $OUT/${name}_$(basename $ck)
+  tail -n 1 $OUT/progress_$name.csv | cut -d, -f1-9
+done
+tar cJf $OUT/train_logs.tar.xz -C $L .   # $OUT takes 8 files: logs, 2 curves, 2 checkpoints, 3 bench
+echo "training done at $(( $(date +%s) - t0 )) s"
+if [ "${BENCH:-0}" = 1 ]; then
+  ck=""
+  for d in $R/confined_e2e/*; do for i in ${CKS:-}; do [ -e $d/model_$i.pt ] && ck="$ck checkpoint=$d/model_$i.pt"
+  done; done
+  for kl in ${KLS:-0.01 0.02}; do ck="$ck checkpoint=$(last_ck $(ls -d $R/confined_e2e/*_e2e_kl${kl#0.}_s$SEED* | tail -1))"; done
+  python benchmark.py $ck device=cuda out=$OUT/bench_e2e_kl.json > /tmp/bench_e2e_kl.log 2>&1
+  echo "benchmark rc=$? at $(( $(date +%s) - t0 )) s"; grep -v "^\[" /tmp/bench_e2e_kl.log | tail -n 25
+fi
