@@ -31,7 +31,8 @@ if [ "${BENCH:-0}" = 1 ]; then
   ck=""
   for d in $R/confined_e2e/*; do for i in ${CKS:-}; do [ -e $d/model_$i.pt ] && ck="$ck checkpoint=$d/model_$i.pt"
   done; done
-  for kl in ${KLS:-0.01 0.02}; do ck="$ck checkpoint=$(last_ck $(ls -d $R/confined_e2e/*_e2e_kl${kl#0.}_s$SEED* | tail -1))"; done
+  for kl in ${KLS:-0.01 0.02}; do  # a run directory stands for its latest checkpoint
+    ck="$ck checkpoint=$(ls -d $R/confined_e2e/*_e2e_kl${kl#0.}_s$SEED* | tail -1)"; done
   python benchmark.py $ck device=cuda out=$OUT/bench_e2e_kl.json > /tmp/bench_e2e_kl.log 2>&1
   echo "benchmark rc=$? at $(( $(date +%s) - t0 )) s"; grep -v "^\[" /tmp/bench_e2e_kl.log | tail -n 25
 fi
