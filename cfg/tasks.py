@@ -87,6 +87,6 @@ register("confined_e2e", ConfinedEnv, e2e_env_cfg, _train_cfg("confined_e2e", 60
 # std rose towards 1 and its mean actions, which the benchmark takes, stood (2 cores, eightieth
 # session); from scratch on one H200 at 4096 envs, after 101 M steps, 0.02 had 8 / 1 / 0.5 %
 # success against 94 / 81 / 63 % (eighty-first). confined_param keeps 0.01 too: on 2 cores neither
-# target walked within 12 M steps (eighty-first).
+# target walked within 24.6 M steps (eighty-first).
 register("confined_hier", ConfinedEnv, hier_env_cfg, _train_cfg("confined_hier", 1500, desired_kl=0.02))
 register("confined_param", ConfinedEnv, param_env_cfg, _train_cfg("confined_param", 1500))
