@@ -84,7 +84,7 @@ register("confined_e2e", ConfinedEnv, e2e_env_cfg, _train_cfg("confined_e2e", 60
 # training success rose later than at 0.02 in 4 of 4 seed pairs on one H200, and on 2 cores in all
 # four draws at 0.01 than in any of six at 0.02 (docs/experiments.md, seventy-first to
 # seventy-eighth sessions); 0.04 did worse on 2 cores. confined_e2e keeps 0.01: at 0.02 its policy
-# std rose towards 1 and its mean actions, which the benchmark takes, stood (2 cores, eightieth
+# std rose towards 1 and its mean actions, which the benchmark takes, learnt little (2 cores, eightieth
 # session); from scratch on one H200 at 4096 envs, after 101 M steps, 0.02 had 8 / 1 / 0.5 %
 # success against 94 / 81 / 63 % (eighty-first). confined_param keeps 0.01 too: on 2 cores neither
 # target walked within 24.6 M steps (eighty-first).
