@@ -8,9 +8,10 @@ set -u
 export PYTHONPATH=/tmp/site:$PWD
 R=/tmp/runs; L=/tmp/logs; mkdir -p $L; t0=$(date +%s); IT=${IT:-800}; SEED=${SEED:-0}
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
+latest_dir() { ls -d $R/confined_e2e/*_$1* 2>/dev/null | tail -1; }  # a run's latest segment (timestamped names)
 last_ck() { ls $1/model_*.pt 2>/dev/null | awk -F'model_' '{print $NF + 0, $0}' | sort -n | tail -1 | cut -d' ' -f2; }
 for kl in ${KLS:-0.01 0.02}; do
-  name=e2e_kl${kl#0.}_s$SEED; d=$(ls -d $R/confined_e2e/*_$name* 2>/dev/null | tail -1)  # the latest segment
+  name=e2e_kl${kl#0.}_s$SEED; d=$(latest_dir $name)
   args="task=confined_e2e num_envs=4096 device=cuda log_root=$R seed=$SEED max_minutes=${MIN:-6}"
   if [ -z "$d" ]; then args="$args run_name=$name train.algorithm.desired_kl=$kl max_iterations=$IT"
   else ck=$(last_ck $d); n=${ck##*_}; n=${n%.pt}; [ $(( n + 1 )) -ge $IT ] && continue
@@ -21,7 +22,7 @@ wait
 for kl in ${KLS:-0.01 0.02}; do
   name=e2e_kl${kl#0.}_s$SEED
   grep -E "^\[train\] (task|done|stop)|Error|Traceback" $L/train_$name.log | tail -3
-  d=$(ls -d $R/confined_e2e/*_${name}* | tail -1); cp $d/progress.csv $OUT/progress_$name.csv  # the whole history
+  d=$(latest_dir $name); cp $d/progress.csv $OUT/progress_$name.csv  # the whole history
   ck=$(last_ck $d); cp $ck $OUT/${name}_$(basename $ck)
   tail -n 1 $OUT/progress_$name.csv | cut -d, -f1-9
 done
@@ -32,7 +33,7 @@ if [ "${BENCH:-0}" = 1 ]; then
   for d in $R/confined_e2e/*; do for i in ${CKS:-}; do [ -e $d/model_$i.pt ] && ck="$ck checkpoint=$d/model_$i.pt"
   done; done
   for kl in ${KLS:-0.01 0.02}; do  # a run directory stands for its latest checkpoint
-    ck="$ck checkpoint=$(ls -d $R/confined_e2e/*_e2e_kl${kl#0.}_s$SEED* | tail -1)"; done
+    ck="$ck checkpoint=$(latest_dir e2e_kl${kl#0.}_s$SEED)"; done
   python benchmark.py $ck device=cuda out=$OUT/bench_e2e_kl.json > /tmp/bench_e2e_kl.log 2>&1
   echo "benchmark rc=$? at $(( $(date +%s) - t0 )) s"; grep -v "^\[" /tmp/bench_e2e_kl.log | tail -n 25
 fi
