@@ -62,26 +62,34 @@ def main() -> None:
             lr = statistics.median(q["learning_rate"] for q in rows if it - 100 < q["iteration"] <= it)
             print(f"| {kl} | {it} ({r['env_steps'] / 1e6:.1f}) | {r['goal_distance_m']:.2f} | {r['policy_std']:.2f} "
                   f"| {lr:.1e} | {100 * r['train_success']:.0f} % | {r['collision_reward']:.1f} |")
+    plot_curves({f"desired_kl {kl}": rows for kl, rows in runs.items()},
+                ("goal_distance_m", "policy_std", "learning_rate"),
+                "confined_e2e from scratch, 4096 envs, seed 0, one H200", HERE / "curves.png", log_keys=("learning_rate",))
+
+
+def plot_curves(runs: dict[str, list[dict[str, float]]], keys: tuple[str, ...], title: str, path: Path,
+                log_keys: tuple[str, ...] = ()) -> None:
+    """One panel per key, one line per run, against env steps; nothing without matplotlib."""
     try:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
         return
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for kl, rows in runs.items():
-        rows = [r for r in rows if "policy_std" in r]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.3 * len(keys), 3.6))
+    for label, rows in runs.items():
+        rows = [r for r in rows if "policy_std" in r]  # the last iteration of a segment logs no block
         x = [r["env_steps"] / 1e6 for r in rows]
-        for ax, key in zip(axes, ("goal_distance_m", "policy_std", "learning_rate")):
-            ax.plot(x, [r[key] for r in rows], label=f"desired_kl {kl}")
+        for ax, key in zip(axes, keys):
+            ax.plot(x, [r[key] for r in rows], label=label, lw=0.8)
             ax.set_title(key.replace("_", " "))
             ax.set_xlabel("env steps (M)")
-    axes[2].set_yscale("log")
+            if key in log_keys:
+                ax.set_yscale("log")
     axes[0].legend()
-    fig.suptitle("confined_e2e from scratch, 4096 envs, seed 0, one H200")
+    fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(HERE / "curves.png", dpi=110)
-
+    fig.savefig(path, dpi=110)
 
 if __name__ == "__main__":
     main()
