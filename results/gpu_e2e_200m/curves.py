@@ -49,5 +49,6 @@ def main() -> None:
                           "confined_e2e from scratch to 200 M steps, 4096 envs, desired_kl 0.01, one H100",
                           HERE / "curves.png")
 
+
 if __name__ == "__main__":
     main()

@@ -2,12 +2,13 @@
 tunnel, from play.py's trajectory.npz files, written as heading.csv and heading.png.
 
     python play.py checkpoint=<seed run>/model_2039.pt level=easy seed=<k> video=false   # k = 0..5
-    python results/gpu_e2e_200m/heading.py s0=<seed 0 checkpoint dir>/play s1=<seed 1 ...>/play
+    python results/gpu_e2e_200m/heading.py "seed 0=<seed 0 checkpoint dir>/play" "seed 1=<...>/play"
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import sys
 from pathlib import Path
 
@@ -34,11 +35,12 @@ def trial_row(label: str, path: Path) -> dict:
 
 def main(argv: list[str]) -> None:
     runs = dict(a.split("=", 1) for a in argv)
-    rows, paths = [], {}
+    rows, paths, wall_y = [], {}, None
     for label, folder in runs.items():
         for f in sorted(Path(folder).glob("*/trajectory.npz")):
             rows.append(trial_row(label, f))
             paths.setdefault(label, []).append(np.load(f)["trunk_pos"])
+            wall_y = json.loads((f.parent / "play.json").read_text())["env"]["terrain"]["wall_y"]
     with open(HERE / "heading.csv", "w", newline="") as f:
         w = csv.DictWriter(f, list(rows[0]))
         w.writeheader()
@@ -52,11 +54,11 @@ def main(argv: list[str]) -> None:
     for ax, (label, trunks) in zip(np.atleast_1d(axes), paths.items()):
         for k, p in enumerate(trunks):
             ax.plot(p[:, 0], p[:, 1], lw=1, label=f"terrain {k}")
-        ax.axhline(1.0, color="k")
-        ax.axhline(-1.0, color="k")
-        ax.set_title(f"{label}: trunk paths, 6 unseen easy terrains")
+        ax.axhline(wall_y, color="k")
+        ax.axhline(-wall_y, color="k")
+        ax.set_title(f"{label}: trunk paths, {len(trunks)} unseen terrains")
         ax.set_xlabel("x (m)")
-    np.atleast_1d(axes)[0].set_ylabel("y (m); walls at ±1 m")
+    np.atleast_1d(axes)[0].set_ylabel(f"y (m); walls at ±{wall_y:g} m")
     fig.tight_layout()
     fig.savefig(HERE / "heading.png", dpi=90)
 
