@@ -18,7 +18,11 @@ collision count split by body group with the number of contacts that began, and 
 trials ended: a fall (trunk too low or tilted, or a diverged simulation) or the time limit, with
 how far the timed-out ones had got. Success rate, collisions and contacts begun carry a
 standard error from resampling whole terrains (the trials of one terrain share its pyramids, so
-10 of them are not 10 independent draws). Writes JSON and Markdown (``out``, default
+10 of them are not 10 independent draws). A trial's random draws come from the env's seeded
+generator over the whole batch, so a terrain evaluated in another batch (``levels=hard`` alone,
+another ``batch`` or ``envs_per_level``) gets other draws: compare runs made with the same
+arguments (on hard, model_10150.pt's 97.6 % in the full batch is 97.3 % with ``levels=hard``;
+results/paper_tables_reruns.md). Writes JSON and Markdown (``out``, default
 logs/benchmark/<time>/benchmark.json) and a bar chart PNG beside them: the paper's three tables
 (success, collisions, env steps), each of ours beside the paper's row. The env steps a run
 needed to converge are read from the progress.csv beside each checkpoint. A run directory given
