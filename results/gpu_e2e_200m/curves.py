@@ -1,13 +1,12 @@
 """Per-iteration curves of the two 200 M-step runs (seeds 0 and 1) from their train logs, two
 segments each, written as curves_s0.csv / curves_s1.csv, a table of chosen iterations on stdout,
-and curves.png. The log parser and the plot are the KL pair's (results/gpu_e2e_kl/curves.py).
+and curves.png. The log parser, the CSV and the plot are the KL pair's (results/gpu_e2e_kl/curves.py).
 
     python results/gpu_e2e_200m/curves.py
 """
 
 from __future__ import annotations
 
-import csv
 import importlib.util
 import statistics
 from pathlib import Path
@@ -28,10 +27,7 @@ def load(seed: int) -> list[dict[str, float]]:
 def main() -> None:
     runs = {seed: load(seed) for seed in SEEDS}
     for seed, rows in runs.items():
-        with open(HERE / f"curves_s{seed}.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, ["iteration", "env_steps", *kl_curves.FIELDS.values()])
-            w.writeheader()
-            w.writerows(rows)
+        kl_curves.write_curves(rows, HERE / f"curves_s{seed}.csv")
     print("| seed | iteration (M steps) | goal distance (m) | at final goal | policy std "
           "| learning rate (median of the 100 iterations before) | training success | collision reward "
           "| episode (s) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |")

@@ -22,8 +22,7 @@ def yaw_deg(quat: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 
-def trial_row(label: str, path: Path) -> dict:
-    d = np.load(path)
+def trial_row(label: str, path: Path, d: np.lib.npyio.NpzFile) -> dict:
     yaw, pos, dt = yaw_deg(d["trunk_quat"]), d["trunk_pos"], float(d["dt"])
     turned = np.abs(yaw) > 45
     return {"run": label, "trial": path.parent.name, "success": bool(d["success"]),
@@ -35,12 +34,14 @@ def trial_row(label: str, path: Path) -> dict:
 
 def main(argv: list[str]) -> None:
     runs = dict(a.split("=", 1) for a in argv)
-    rows, paths, wall_y = [], {}, None
+    rows, paths, trials = [], {}, []
     for label, folder in runs.items():
         for f in sorted(Path(folder).glob("*/trajectory.npz")):
-            rows.append(trial_row(label, f))
-            paths.setdefault(label, []).append(np.load(f)["trunk_pos"])
-            wall_y = json.loads((f.parent / "play.json").read_text())["env"]["terrain"]["wall_y"]
+            d = np.load(f)
+            rows.append(trial_row(label, f, d))
+            paths.setdefault(label, []).append(d["trunk_pos"])
+            trials.append(f)
+    wall_y = json.loads((trials[0].parent / "play.json").read_text())["env"]["terrain"]["wall_y"]
     with open(HERE / "heading.csv", "w", newline="") as f:
         w = csv.DictWriter(f, list(rows[0]))
         w.writeheader()

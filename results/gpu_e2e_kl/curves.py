@@ -44,13 +44,18 @@ def parse(log: Path) -> list[dict[str, float]]:
     return [{"iteration": i, "env_steps": steps[i], **blocks[i]} for i in sorted(blocks) if i in steps]
 
 
+def write_curves(rows: list[dict[str, float]], path: Path) -> None:
+    """``parse``'s rows as CSV, one column per field (blank where an iteration logged none)."""
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, ["iteration", "env_steps", *FIELDS.values()])
+        w.writeheader()
+        w.writerows(rows)
+
+
 def main() -> None:
     runs = {kl: parse(HERE / f"train_e2e_kl{kl[2:]}_s0.log.xz") for kl in ("0.01", "0.02")}
     for kl, rows in runs.items():
-        with open(HERE / f"curves_kl{kl[2:]}_s0.csv", "w", newline="") as f:
-            w = csv.DictWriter(f, ["iteration", "env_steps", *FIELDS.values()])
-            w.writeheader()
-            w.writerows(rows)
+        write_curves(rows, HERE / f"curves_kl{kl[2:]}_s0.csv")
     print("| KL target | iteration (M steps) | goal distance (m) | policy std "
           "| learning rate (median of the 100 iterations before) | training success | collision reward |\n"
           "| --- | --- | --- | --- | --- | --- | --- |")
@@ -90,6 +95,7 @@ def plot_curves(runs: dict[str, list[dict[str, float]]], keys: tuple[str, ...], 
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+
 
 if __name__ == "__main__":
     main()
