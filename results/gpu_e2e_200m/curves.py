@@ -1,6 +1,7 @@
-"""Per-iteration curves of the four 200 M-step runs (seeds 0 to 3) from their train logs, two
-segments each, written as curves_s<seed>.csv, a table of chosen iterations on stdout,
-and curves.png. The log parser, the CSV and the plot are the KL pair's (results/gpu_e2e_kl/curves.py).
+"""Per-iteration curves of the 200 M-step runs from their train logs (every seed with a
+train_s<seed>_its*.log.xz here: seeds 0 to 3), two segments each, written as curves_s<seed>.csv,
+a table of chosen iterations on stdout, and curves.png. The log parser, the CSV and the plot are
+the KL pair's (results/gpu_e2e_kl/curves.py).
 
     python results/gpu_e2e_200m/curves.py
 """
@@ -15,7 +16,7 @@ HERE = Path(__file__).resolve().parent
 _spec = importlib.util.spec_from_file_location("kl_curves", HERE.parent / "gpu_e2e_kl" / "curves.py")
 kl_curves = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(kl_curves)
-SEEDS = (0, 1, 2, 3)
+SEEDS = sorted({int(p.name.split("_")[1][1:]) for p in HERE.glob("train_s*_its*.log.xz")})
 
 
 def load(seed: int) -> list[dict[str, float]]:
