@@ -3,12 +3,13 @@
 # (seed $SEED, IT iterations, checkpoints every 50; a later call with the same IT does nothing, a
 # larger IT resumes each run from its last checkpoint), each cut with a checkpoint after MIN minutes
 # of training (a cold Warp cache adds ~190 s of compiling first). Then benchmarks, if BENCH=1,
-# checkpoints CKS of every run on the paper's 3000 trials.
+# checkpoints CKS of these runs (seed $SEED, the KLs in $KLS) on the paper's 3000 trials.
 set -u
 export PYTHONPATH=/tmp/site:$PWD
 R=/tmp/runs; L=/tmp/logs; mkdir -p $L; t0=$(date +%s); IT=${IT:-800}; SEED=${SEED:-0}
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
-latest_dir() { ls -d $R/confined_e2e/*_$1* 2>/dev/null | tail -1; }  # a run's latest segment (timestamped names)
+run_dirs() { ls -d $R/confined_e2e/*_$1 $R/confined_e2e/*_$1_r* 2>/dev/null; }  # a run's segments, oldest first
+latest_dir() { run_dirs $1 | tail -1; }  # (timestamped names; _s1 does not match _s10)
 last_ck() { ls $1/model_*.pt 2>/dev/null | awk -F'model_' '{print $NF + 0, $0}' | sort -n | tail -1 | cut -d' ' -f2; }
 for kl in ${KLS:-0.01 0.02}; do
   name=e2e_kl${kl#0.}_s$SEED; d=$(latest_dir $name)
@@ -30,8 +31,9 @@ tar cJf $OUT/train_logs.tar.xz -C $L .   # $OUT takes 8 files: logs, 2 curves, 2
 echo "training done at $(( $(date +%s) - t0 )) s"
 if [ "${BENCH:-0}" = 1 ]; then
   ck=""
-  for d in $R/confined_e2e/*; do for i in ${CKS:-}; do [ -e $d/model_$i.pt ] && ck="$ck checkpoint=$d/model_$i.pt"
-  done; done
+  for kl in ${KLS:-0.01 0.02}; do name=e2e_kl${kl#0.}_s$SEED
+    for d in $(run_dirs $name); do for i in ${CKS:-}; do [ -e $d/model_$i.pt ] && ck="$ck checkpoint=$d/model_$i.pt"
+    done; done; done
   for kl in ${KLS:-0.01 0.02}; do  # a run directory stands for its latest checkpoint
     ck="$ck checkpoint=$(latest_dir e2e_kl${kl#0.}_s$SEED)"; done
   python benchmark.py $ck device=cuda out=$OUT/bench_e2e_kl.json > /tmp/bench_e2e_kl.log 2>&1
