@@ -69,22 +69,32 @@ def target_speed(env, max_speed: float = 0.5) -> torch.Tensor:
     Unlike ``exploration`` it grows with speed, so walking beats shuffling; the cap keeps
     rushing into obstacles from paying.
     """
+    return _speed_towards_target(env).clamp(max=max_speed) / max_speed
+
+
+def _speed_towards_target(env) -> torch.Tensor:
+    """v · r̂: the planar body velocity's component towards the target (m/s)."""
     r = env.target_body_xy
-    towards = (env.base_lin_vel[:, :2] * r).sum(1) / r.norm(dim=1).clamp(min=1e-6)
-    return towards.clamp(max=max_speed) / max_speed
+    return (env.base_lin_vel[:, :2] * r).sum(1) / r.norm(dim=1).clamp(min=1e-6)
 
 
 @term
-def feet_air_time(env, min_s: float = 0.1, max_s: float = 0.4, min_target_distance: float = 0.1) -> torch.Tensor:
+def feet_air_time(env, min_s: float = 0.1, max_s: float = 0.4, min_target_distance: float = 0.1,
+                  min_speed_towards: float | None = None) -> torch.Tensor:
     """Σ_feet clip(t_air − t_min, 0, t_max − t_min) at each touchdown, while the target is farther
-    than ``min_target_distance`` (a stepping bonus after legged_gym's; not in the paper).
+    than ``min_target_distance`` and, if ``min_speed_towards`` is set, while the body moves towards
+    it at least that fast (m/s) (a stepping bonus after legged_gym's; not in the paper).
 
     Positive only: a per-touchdown cost for short flights (legged_gym's ``t_air − 0.5``) made
-    our policies keep their feet planted rather than step (docs/experiments.md, run 7).
+    our policies keep their feet planted rather than step (docs/experiments.md, run 7). The speed
+    gate stops paying for stepping in place, which a stalled end-to-end draw earned more of per
+    episode than any draw that learnt (docs/experiments.md, eighty-fourth session).
     """
-    moving = env.target_body_xy.norm(dim=1) > min_target_distance
+    paid_now = env.target_body_xy.norm(dim=1) > min_target_distance
+    if min_speed_towards is not None:
+        paid_now &= _speed_towards_target(env) >= min_speed_towards
     paid = (env.feet_touchdown_air_time - min_s).clamp(0.0, max_s - min_s) * env.feet_touchdown
-    return paid.sum(1) * moving
+    return paid.sum(1) * paid_now
 
 
 @term

@@ -11,6 +11,7 @@ import warp as wp
 from rsl_rl.runners import OnPolicyRunner
 
 from cfg.base import ConfinedEnvCfg, PlannerCfg, RewardTermCfg, TrainCfg
+from cfg.tasks import e2e_env_cfg
 from dexloco import registry
 from dexloco.config import ConfigError, apply_overrides, from_dict, to_dict
 from dexloco.managers import DomainRandomization, GoalCurriculum
@@ -19,6 +20,7 @@ from envs.observations import scan_points
 from envs.terrain import generate
 from planners.reactive import ReactivePlanner, candidate_grid
 from rewards import terms
+from rewards.manager import RewardManager
 from tests.conftest import one_pyramid_terrain
 
 TASKS = ("confined_e2e", "confined_hier", "confined_param")
@@ -322,6 +324,11 @@ def test_reward_terms_by_hand():
     env.target_body_xy = torch.tensor([[1.0, 0.0], [0.05, 0.0]])
     assert terms.feet_air_time(env, min_s=0.1, max_s=0.4, min_target_distance=0.1).tolist() == approx([0.3, 0.0])
     assert terms.feet_air_time(env, min_s=0.05, max_s=0.3, min_target_distance=0.01).tolist() == approx([0.3, 0.25])
+    # gated on speed towards the target: env 0 moves at 0.3 m/s towards x, env 1 at 0.05 m/s
+    gated = dict(min_s=0.05, max_s=0.3, min_target_distance=0.01)
+    assert terms.feet_air_time(env, **gated, min_speed_towards=0.05).tolist() == approx([0.3, 0.25])
+    assert terms.feet_air_time(env, **gated, min_speed_towards=0.1).tolist() == approx([0.3, 0.0])
+    assert terms.feet_air_time(env, **gated, min_speed_towards=0.4).tolist() == approx([0.0, 0.0])
     assert terms.joint_acc(env).tolist() == approx([48.0, 48.0])
     assert terms.torque(env).tolist() == approx([108.0, 108.0])
     assert terms.collision(env).tolist() == [3.0, 0.0]
@@ -336,7 +343,6 @@ def test_reward_terms_by_hand():
 
 
 def test_reward_config_is_checked_at_build_time():
-    from rewards.manager import RewardManager
     with pytest.raises(ValueError, match="unknown term 'colision'"):
         RewardManager({"c": RewardTermCfg("colision", -1.0)}, 2, 0.02, torch.device("cpu"))
     with pytest.raises(ValueError, match="no parameter 'speed'"):
@@ -347,7 +353,6 @@ def test_reward_config_is_checked_at_build_time():
 
 
 def test_reward_episode_sums_skip_diverged_worlds():
-    from rewards.manager import RewardManager
     m = RewardManager({"s": RewardTermCfg("stalling", -1.0), "g": RewardTermCfg("goal_reached", 2.0, scale_by_dt=False),
                        "f": RewardTermCfg("fell", -10.0, scale_by_dt=False)}, 2, 0.02, torch.device("cpu"))
     env = _fake_env()
@@ -392,6 +397,9 @@ def test_config_overrides_are_strict():
         apply_overrides(cfg, {"rewards.collision.wieght": 1})  # below a dict entry the error still names the whole key
     with pytest.raises(ConfigError, match=r"key 'train.ppo.lr'; the train config's top-level fields: .*, algorithm, "):
         apply_overrides(TrainCfg(), {"ppo.lr": "1e-3"}, prefix="train.")  # nothing close: what there is instead
+    gated = apply_overrides(e2e_env_cfg(), {"rewards.air_time.params.min_speed_towards": "0.1"})  # a term's new parameter
+    assert gated.rewards["air_time"].params == {"min_speed_towards": 0.1}
+    RewardManager(gated.rewards, 2, 0.02, torch.device("cpu"))  # which the term's signature accepts
     added = apply_overrides(cfg, {"rewards.progress": '{"func": "target_speed", "weight": 1, "params": {"max_speed": 0.4}}'})
     assert added.rewards["progress"].func == "target_speed" and added.rewards["progress"].params == {"max_speed": 0.4}
     with pytest.raises(ConfigError, match="rewards.progress.fnc"):

@@ -4,24 +4,28 @@
 # larger IT resumes each run from its last checkpoint), each cut with a checkpoint after MIN minutes
 # of training (a cold Warp cache adds ~190 s of compiling first). Then benchmarks, if BENCH=1,
 # checkpoints CKS of these runs (seed $SEED, the KLs in $KLS) on the paper's 3000 trials.
+# A variant: TAG names it (e2e_kl01_<TAG>_s<SEED>) and EXTRA holds its overrides, given at the
+# fresh start only (a resume takes the checkpoint's config), e.g. TAG=gate
+# EXTRA=rewards.air_time.params.min_speed_towards=0.1.
 set -u
 export PYTHONPATH=/tmp/site:$PWD
 R=/tmp/runs; L=/tmp/logs; mkdir -p $L; t0=$(date +%s); IT=${IT:-800}; SEED=${SEED:-0}
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
+run_name() { echo e2e_kl${1#0.}${TAG:+_$TAG}_s$SEED; }
 run_dirs() { ls -d $R/confined_e2e/*_$1 $R/confined_e2e/*_$1_r* 2>/dev/null; }  # a run's segments, oldest first
 latest_dir() { run_dirs $1 | tail -1; }  # (timestamped names; _s1 does not match _s10)
 last_ck() { ls $1/model_*.pt 2>/dev/null | awk -F'model_' '{print $NF + 0, $0}' | sort -n | tail -1 | cut -d' ' -f2; }
 for kl in ${KLS:-0.01 0.02}; do
-  name=e2e_kl${kl#0.}_s$SEED; d=$(latest_dir $name)
+  name=$(run_name $kl); d=$(latest_dir $name)
   args="task=confined_e2e num_envs=4096 device=cuda log_root=$R seed=$SEED max_minutes=${MIN:-6}"
-  if [ -z "$d" ]; then args="$args run_name=$name train.algorithm.desired_kl=$kl max_iterations=$IT"
+  if [ -z "$d" ]; then args="$args run_name=$name train.algorithm.desired_kl=$kl max_iterations=$IT ${EXTRA:-}"
   else ck=$(last_ck $d); n=${ck##*_}; n=${n%.pt}; [ $(( n + 1 )) -ge $IT ] && continue
     args="$args run_name=${name}_r$n resume=$ck max_iterations=$(( IT - n - 1 ))"; fi
   python train.py $args > $L/train_$name.log 2>&1 &
 done
 wait
 for kl in ${KLS:-0.01 0.02}; do
-  name=e2e_kl${kl#0.}_s$SEED
+  name=$(run_name $kl)
   grep -E "^\[train\] (task|done|stop)|Error|Traceback" $L/train_$name.log | tail -3
   d=$(latest_dir $name); cp $d/progress.csv $OUT/progress_$name.csv  # the whole history
   ck=$(last_ck $d); cp $ck $OUT/${name}_$(basename $ck)
@@ -31,11 +35,11 @@ tar cJf $OUT/train_logs.tar.xz -C $L .   # $OUT takes 8 files: logs, 2 curves, 2
 echo "training done at $(( $(date +%s) - t0 )) s"
 if [ "${BENCH:-0}" = 1 ]; then
   ck=""
-  for kl in ${KLS:-0.01 0.02}; do name=e2e_kl${kl#0.}_s$SEED
+  for kl in ${KLS:-0.01 0.02}; do name=$(run_name $kl)
     for d in $(run_dirs $name); do for i in ${CKS:-}; do [ -e $d/model_$i.pt ] && ck="$ck checkpoint=$d/model_$i.pt"
     done; done; done
   for kl in ${KLS:-0.01 0.02}; do  # a run directory stands for its latest checkpoint
-    ck="$ck checkpoint=$(latest_dir e2e_kl${kl#0.}_s$SEED)"; done
+    ck="$ck checkpoint=$(latest_dir $(run_name $kl))"; done
   python benchmark.py $ck device=cuda out=$OUT/bench_e2e_kl.json > /tmp/bench_e2e_kl.log 2>&1
   echo "benchmark rc=$? at $(( $(date +%s) - t0 )) s"; grep -v "^\[" /tmp/bench_e2e_kl.log | tail -n 25
 fi
