@@ -18,6 +18,7 @@ FIELDS = {  # the rsl-rl block's label -> our column
     "Mean policy std": "policy_std",
     "Episode/success_rate": "train_success",
     "Episode_Reward/collision": "collision_reward",
+    "Episode_Reward/air_time": "air_time_reward",
     "Episode/length_s": "episode_s",
     "Curriculum/goal_distance": "goal_distance_m",
     "Curriculum/at_final_goal": "at_final_goal",
