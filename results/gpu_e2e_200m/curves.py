@@ -19,9 +19,10 @@ _spec.loader.exec_module(kl_curves)
 SEEDS = sorted({int(p.name.split("_")[1][1:]) for p in HERE.glob("train_s*_its*.log.xz")})
 
 
-def load(seed: int) -> list[dict[str, float]]:
-    """Both segments of one seed's run, in iteration order (the segments' logs do not overlap)."""
-    logs = sorted(HERE.glob(f"train_s{seed}_its*.log.xz"), key=lambda p: int(p.name.split("its")[1].split("-")[0]))
+def load(seed: int, here: Path = HERE) -> list[dict[str, float]]:
+    """Both segments of one seed's run in ``here``, in iteration order (the segments' logs do not
+    overlap)."""
+    logs = sorted(here.glob(f"train_s{seed}_its*.log.xz"), key=lambda p: int(p.name.split("its")[1].split("-")[0]))
     return [row for log in logs for row in kl_curves.parse(log)]
 
 

@@ -25,13 +25,8 @@ ungated = _module("ungated_curves", HERE.parent / "gpu_e2e_200m" / "curves.py")
 GATED_SEEDS = (1, 3)
 
 
-def load_gated(seed: int) -> list[dict[str, float]]:
-    logs = sorted(HERE.glob(f"train_s{seed}_its*.log.xz"), key=lambda p: int(p.name.split("its")[1].split("-")[0]))
-    return [row for log in logs for row in ungated.kl_curves.parse(log)]
-
-
 def main() -> None:
-    runs = {f"seed {s}, gated": load_gated(s) for s in GATED_SEEDS}
+    runs = {f"seed {s}, gated": ungated.load(s, HERE) for s in GATED_SEEDS}
     for seed, rows in zip(GATED_SEEDS, runs.values()):
         ungated.kl_curves.write_curves(rows, HERE / f"curves_s{seed}.csv")
     runs.update({f"seed {s}": ungated.load(s) for s in ungated.SEEDS})
