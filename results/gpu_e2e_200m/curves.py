@@ -16,7 +16,14 @@ HERE = Path(__file__).resolve().parent
 _spec = importlib.util.spec_from_file_location("kl_curves", HERE.parent / "gpu_e2e_kl" / "curves.py")
 kl_curves = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(kl_curves)
-SEEDS = sorted({int(p.name.split("_")[1][1:]) for p in HERE.glob("train_s*_its*.log.xz")})
+
+
+def seeds(here: Path = HERE) -> list[int]:
+    """The seeds with a train_s<seed>_its*.log.xz in ``here``."""
+    return sorted({int(p.name.split("_")[1][1:]) for p in here.glob("train_s*_its*.log.xz")})
+
+
+SEEDS = seeds()
 
 
 def load(seed: int, here: Path = HERE) -> list[dict[str, float]]:

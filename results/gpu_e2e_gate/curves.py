@@ -22,7 +22,7 @@ def _module(name: str, path: Path):
 
 
 ungated = _module("ungated_curves", HERE.parent / "gpu_e2e_200m" / "curves.py")
-GATED_SEEDS = (1, 3)
+GATED_SEEDS = ungated.seeds(HERE)
 
 
 def main() -> None:
