@@ -1,7 +1,7 @@
 """Per-iteration curves of the 200 M-step runs from their train logs (every seed with a
-train_s<seed>_its*.log.xz here: seeds 0 to 3), two segments each, written as curves_s<seed>.csv,
-a table of chosen iterations on stdout, and curves.png. The log parser, the CSV and the plot are
-the KL pair's (results/gpu_e2e_kl/curves.py).
+train_s<seed>_its*.log.xz here: seeds 0 to 5), two or three segments each, written as
+curves_s<seed>.csv, a table of chosen iterations on stdout, and curves.png. The log parser, the
+CSV and the plot are the KL pair's (results/gpu_e2e_kl/curves.py).
 
     python results/gpu_e2e_200m/curves.py
 """
@@ -27,7 +27,7 @@ SEEDS = seeds()
 
 
 def load(seed: int, here: Path = HERE) -> list[dict[str, float]]:
-    """Both segments of one seed's run in ``here``, in iteration order (the segments' logs do not
+    """Every segment of one seed's run in ``here``, in iteration order (the segments' logs do not
     overlap)."""
     logs = sorted(here.glob(f"train_s{seed}_its*.log.xz"), key=lambda p: int(p.name.split("its")[1].split("-")[0]))
     return [row for log in logs for row in kl_curves.parse(log)]
@@ -51,7 +51,8 @@ def main() -> None:
                   f"| {r['collision_reward']:.1f} | {r['episode_s']:.1f} |")
     kl_curves.plot_curves({f"seed {seed}": rows for seed, rows in runs.items()},
                           ("goal_distance_m", "train_success", "collision_reward", "policy_std"),
-                          "confined_e2e from scratch to 200 M steps, 4096 envs, desired_kl 0.01, one H100",
+                          "confined_e2e from scratch to 200 M steps, 4096 envs, desired_kl 0.01, "
+                          "one H100 (seeds 0-3) or H200 (4, 5)",
                           HERE / "curves.png")
 
 

@@ -1,7 +1,7 @@
 """Curves of the two gated-air-time runs (seeds 1 and 3, `min_speed_towards=0.1`) beside the
-four ungated 200 M-step runs of results/gpu_e2e_200m: curves_s<seed>.csv for the gated runs, a
-table of chosen iterations on stdout (the air-time reward per episode and per second of
-episode among them), and curves.png. Parser, CSV and plot are results/gpu_e2e_kl/curves.py's.
+ungated 200 M-step runs of results/gpu_e2e_200m (every seed there): curves_s<seed>.csv for the
+gated runs, a table of chosen iterations on stdout (the air-time reward per episode and per
+second of episode among them), and curves.png. Parser, CSV and plot are results/gpu_e2e_kl/curves.py's.
 
     python results/gpu_e2e_gate/curves.py
 """
@@ -42,7 +42,7 @@ def main() -> None:
                   f"| {r['episode_s']:.1f} | {r['goal_distance_m']:.2f} | {r['policy_std']:.2f} |")
     ungated.kl_curves.plot_curves(runs, ("train_success", "air_time_reward", "goal_distance_m", "policy_std"),
                                   "confined_e2e to 200 M steps, 4096 envs: air time gated on speed towards the "
-                                  "target (H200) and not (H100)", HERE / "curves.png")
+                                  "target (H200) and not (H100, seeds 4 and 5 H200)", HERE / "curves.png")
 
 
 if __name__ == "__main__":
