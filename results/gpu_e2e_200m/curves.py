@@ -41,10 +41,8 @@ def main() -> None:
           "| learning rate (median of the 100 iterations before) | training success | collision reward "
           "| episode (s) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for seed, rows in runs.items():
-        for it in (200, 400, 600, 800, 1000, 1200, 1400, 1600, 1800, 2000):
-            r = next((r for r in rows if r["iteration"] == it), None)
-            if r is None or "policy_std" not in r:
-                continue
+        for r in kl_curves.logged_at(rows, (200, 400, 600, 800, 1000, 1200, 1400, 1600, 1800, 2000)):
+            it = r["iteration"]
             lr = statistics.median(q["learning_rate"] for q in rows if it - 100 < q["iteration"] <= it)
             print(f"| {seed} | {it} ({r['env_steps'] / 1e6:.1f}) | {r['goal_distance_m']:.2f} | {r['at_final_goal']:.2f} "
                   f"| {r['policy_std']:.2f} | {lr:.1e} | {100 * r['train_success']:.0f} % "

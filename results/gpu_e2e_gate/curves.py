@@ -33,11 +33,8 @@ def main() -> None:
     print("| run | iteration (M steps) | air-time reward per episode | per second of episode | training success "
           "| episode (s) | goal distance (m) | policy std |\n| --- | --- | --- | --- | --- | --- | --- | --- |")
     for label, rows in runs.items():
-        for it in (400, 600, 1000, 1600, 2000):
-            r = next((r for r in rows if r["iteration"] == it), None)
-            if r is None or "policy_std" not in r:
-                continue
-            print(f"| {label} | {it} ({r['env_steps'] / 1e6:.1f}) | {r['air_time_reward']:.2f} "
+        for r in ungated.kl_curves.logged_at(rows, (400, 600, 1000, 1600, 2000)):
+            print(f"| {label} | {r['iteration']} ({r['env_steps'] / 1e6:.1f}) | {r['air_time_reward']:.2f} "
                   f"| {r['air_time_reward'] / r['episode_s']:.2f} | {100 * r['train_success']:.0f} % "
                   f"| {r['episode_s']:.1f} | {r['goal_distance_m']:.2f} | {r['policy_std']:.2f} |")
     ungated.kl_curves.plot_curves(runs, ("train_success", "air_time_reward", "goal_distance_m", "policy_std"),

@@ -53,6 +53,12 @@ def write_curves(rows: list[dict[str, float]], path: Path) -> None:
         w.writerows(rows)
 
 
+def logged_at(rows: list[dict[str, float]], iterations: tuple[int, ...]) -> list[dict[str, float]]:
+    """The rows of those iterations that logged rsl-rl's block (the last of a segment logs none)."""
+    by_iteration = {r["iteration"]: r for r in rows}
+    return [by_iteration[it] for it in iterations if it in by_iteration and "policy_std" in by_iteration[it]]
+
+
 def main() -> None:
     runs = {kl: parse(HERE / f"train_e2e_kl{kl[2:]}_s0.log.xz") for kl in ("0.01", "0.02")}
     for kl, rows in runs.items():
@@ -61,10 +67,8 @@ def main() -> None:
           "| learning rate (median of the 100 iterations before) | training success | collision reward |\n"
           "| --- | --- | --- | --- | --- | --- | --- |")
     for kl, rows in runs.items():
-        for it in (100, 200, 300, 400, 500, 658, 800, 1023):  # the last of each segment logs no block
-            r = next((r for r in rows if r["iteration"] == it), None)
-            if r is None or "policy_std" not in r:
-                continue
+        for r in logged_at(rows, (100, 200, 300, 400, 500, 658, 800, 1023)):
+            it = r["iteration"]
             lr = statistics.median(q["learning_rate"] for q in rows if it - 100 < q["iteration"] <= it)
             print(f"| {kl} | {it} ({r['env_steps'] / 1e6:.1f}) | {r['goal_distance_m']:.2f} | {r['policy_std']:.2f} "
                   f"| {lr:.1e} | {100 * r['train_success']:.0f} % | {r['collision_reward']:.1f} |")
