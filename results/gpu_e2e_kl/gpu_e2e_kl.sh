@@ -14,8 +14,9 @@ set -u
 export PYTHONPATH=/tmp/site:$PWD
 R=/tmp/runs; L=/tmp/logs; mkdir -p $L; t0=$(date +%s); IT=${IT:-800}; SEED=${SEED:-0}
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader
+[ -s $L/gpu_monitor.csv ] && fmt=csv,noheader || fmt=csv   # one header over a warm host's calls
 nvidia-smi --query-gpu=timestamp,clocks.sm,clocks.mem,temperature.gpu,power.draw,utilization.gpu,memory.used \
-  --format=csv -l 5 >> $L/gpu_monitor.csv 2>&1 & mon=$!
+  --format=$fmt -l 5 >> $L/gpu_monitor.csv 2>&1 & mon=$!
 (while :; do echo "$(date +%s) $(cat /proc/loadavg)"; sleep 5; done) >> $L/loadavg.log & load=$!
 run_name() { echo e2e_kl${1#0.}${TAG:+_$TAG}_s$SEED; }
 run_dirs() { ls -d $R/confined_e2e/*_$1 $R/confined_e2e/*_$1_r* 2>/dev/null; }  # a run's segments, oldest first
