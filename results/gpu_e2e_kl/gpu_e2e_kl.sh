@@ -22,6 +22,7 @@ run_name() { echo e2e_kl${1#0.}${TAG:+_$TAG}_s$SEED; }
 run_dirs() { ls -d $R/confined_e2e/*_$1 $R/confined_e2e/*_$1_r* 2>/dev/null; }  # a run's segments, oldest first
 latest_dir() { run_dirs $1 | tail -1; }  # (timestamped names; _s1 does not match _s10)
 last_ck() { ls $1/model_*.pt 2>/dev/null | awk -F'model_' '{print $NF + 0, $0}' | sort -n | tail -1 | cut -d' ' -f2; }
+numbered_cks() { for d in $(run_dirs $1); do for i in $2; do [ -e $d/model_$i.pt ] && echo $d/model_$i.pt; done; done; }
 for kl in ${KLS:-0.01 0.02}; do
   name=$(run_name $kl); d=$(latest_dir $name)
   args="task=confined_e2e num_envs=4096 device=cuda log_root=$R seed=$SEED max_minutes=${MIN:-6}"
@@ -38,8 +39,7 @@ for kl in ${KLS:-0.01 0.02}; do
   grep -E "^\[train\] (task|done|stop)|Error|Traceback" $L/train_$name.log | tail -3
   d=$(latest_dir $name); cp $d/progress.csv $OUT/progress_$name.csv  # the whole history
   ck=$(last_ck $d); cp $ck $OUT/${name}_$(basename $ck)
-  for i in ${KEEP:-}; do for k in $(run_dirs $name); do
-    [ -e $k/model_$i.pt ] && cp $k/model_$i.pt $OUT/${name}_model_$i.pt; done; done
+  for k in $(numbered_cks $name "${KEEP:-}"); do cp $k $OUT/${name}_$(basename $k); done
   tail -n 1 $OUT/progress_$name.csv | cut -d, -f1-9
 done
 tar cJf $OUT/train_logs.tar.xz -C $L .   # $OUT takes 8 files: logs, 2 curves, 2 checkpoints, 3 bench
@@ -47,8 +47,7 @@ echo "training done at $(( $(date +%s) - t0 )) s"
 if [ "${BENCH:-0}" = 1 ]; then
   ck=""
   for kl in ${KLS:-0.01 0.02}; do name=$(run_name $kl)
-    for d in $(run_dirs $name); do for i in ${CKS:-}; do [ -e $d/model_$i.pt ] && ck="$ck checkpoint=$d/model_$i.pt"
-    done; done; done
+    for k in $(numbered_cks $name "${CKS:-}"); do ck="$ck checkpoint=$k"; done; done
   for kl in ${KLS:-0.01 0.02}; do  # a run directory stands for its latest checkpoint
     ck="$ck checkpoint=$(latest_dir $(run_name $kl))"; done
   python benchmark.py $ck device=cuda out=$OUT/bench_e2e_kl.json > /tmp/bench_e2e_kl.log 2>&1
