@@ -30,11 +30,13 @@ ITERATION = re.compile(r"^\[train\] it (\d+)/\d+\s+env_steps ([\d,]+)")
 
 def parse(log: Path) -> list[dict[str, float]]:
     """One row per iteration: the block under rsl-rl's `Learning iteration N` header, and the
-    env steps of our `[train] it N+1` line."""
+    env steps of our `[train] it N+1` line. The log is read as xz if its name ends in .xz, else
+    as plain text (a GPU host's log before it is packed)."""
     blocks: dict[int, dict[str, float]] = {}
     steps: dict[int, int] = {}
     it = None
-    for line in lzma.open(log, "rt"):
+    opener = lzma.open if log.suffix == ".xz" else open
+    for line in opener(log, "rt"):
         if (m := HEADER.search(line)):
             it = int(m[1])
             blocks[it] = {}
