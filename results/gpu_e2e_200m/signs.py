@@ -19,9 +19,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-_spec = importlib.util.spec_from_file_location("kl_curves", HERE.parent / "gpu_e2e_kl" / "curves.py")
-kl_curves = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(kl_curves)
+_spec = importlib.util.spec_from_file_location("curves_200m", HERE / "curves.py")
+curves_200m = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(curves_200m)
+kl_curves = curves_200m.kl_curves  # the log parser, which curves.py already loads
 
 Row = dict[str, float]
 # (name, iteration, reading, predicts a stall, how the reading is printed)
@@ -64,10 +65,7 @@ def main(argv: list[str]) -> int:
         rows = sorted((r for a in argv for r in kl_curves.parse(Path(a))), key=lambda r: r["iteration"])
         runs = {Path(argv[0]).name.split(".")[0]: rows}
     else:
-        curves = importlib.util.spec_from_file_location("curves_200m", HERE / "curves.py")
-        module = importlib.util.module_from_spec(curves)
-        curves.loader.exec_module(module)
-        runs = {f"seed {seed}": module.load(seed) for seed in module.SEEDS}
+        runs = {f"seed {seed}": curves_200m.load(seed) for seed in curves_200m.SEEDS}
     print(table(runs))
     return 0
 

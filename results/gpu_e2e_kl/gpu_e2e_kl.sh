@@ -70,13 +70,13 @@ done
 for p in $pids; do wait ${p%:*}; done
 kill ${dog:-} ${mon:-} $load 2>/dev/null
 for kl in ${KLS:-0.01 0.02}; do
-  name=$(run_name $kl); [ -z "$(latest_dir $name)" ] && continue
+  name=$(run_name $kl); d=$(latest_dir $name); [ -z "$d" ] && continue
   logs=$(run_logs $name)  # none where this call found the run already done
   if [ -n "$logs" ]; then
     grep -hE "^\[train\] (task|done|stop|Ctrl-C|max_minutes)|Error|Traceback" $logs | tail -4
     python results/gpu_e2e_200m/signs.py $logs | tail -n 1
   fi
-  d=$(latest_dir $name); cp $d/progress.csv $OUT/progress_$name.csv  # the whole history
+  cp $d/progress.csv $OUT/progress_$name.csv  # the whole history
   ck=$(last_ck $d); cp $ck $OUT/${name}_$(basename $ck)
   for k in $(numbered_cks $name "${KEEP:-}"); do cp $k $OUT/${name}_$(basename $k); done
   tail -n 1 $OUT/progress_$name.csv | cut -d, -f1-9
