@@ -1,5 +1,5 @@
 """Per-iteration curves of the 200 M-step runs from their train logs (every seed with a
-train_s<seed>_its*.log.xz here: seeds 0 to 9, seed 8 only to iteration 682), one to three
+train_s<seed>_its*.log.xz here: seeds 0 to 10, seed 8 only to iteration 682), one to three
 segments each, written as curves_s<seed>.csv, a table of chosen iterations on stdout, and
 curves.png. The log parser, the CSV and the plot are the KL pair's (results/gpu_e2e_kl/curves.py).
 
@@ -50,7 +50,7 @@ def main() -> None:
     kl_curves.plot_curves({f"seed {seed}": rows for seed, rows in runs.items()},
                           ("goal_distance_m", "train_success", "collision_reward", "policy_std"),
                           "confined_e2e from scratch to 200 M steps, 4096 envs, desired_kl 0.01, "
-                          "one H100 (seeds 0-3, 6-9) or H200 (4, 5)",
+                          "one H100 (seeds 0-3, 6-10) or H200 (4, 5)",
                           HERE / "curves.png")
 
 
