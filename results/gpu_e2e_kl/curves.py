@@ -89,16 +89,17 @@ def plot_curves(runs: dict[str, list[dict[str, float]]], keys: tuple[str, ...], 
     except ImportError:
         return
     fig, axes = plt.subplots(1, len(keys), figsize=(4.3 * len(keys), 3.6))
-    for label, rows in runs.items():
+    for i, (label, rows) in enumerate(runs.items()):
         rows = [r for r in rows if "policy_std" in r]  # the last iteration of a segment logs no block
         x = [r["env_steps"] / 1e6 for r in rows]
+        style = "-" if i < 10 else "--"  # the colour cycle has ten colours: the eleventh run repeats the first's
         for ax, key in zip(axes, keys):
-            ax.plot(x, [r[key] for r in rows], label=label, lw=0.8)
+            ax.plot(x, [r[key] for r in rows], style, label=label, lw=0.8)
             ax.set_title(key.replace("_", " "))
             ax.set_xlabel("env steps (M)")
             if key in log_keys:
                 ax.set_yscale("log")
-    axes[0].legend()
+    axes[0].legend(fontsize="x-small" if len(runs) > 10 else None)  # a dozen labels overflow the panel
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
