@@ -1,5 +1,6 @@
 """Where the two seeds' last checkpoints go on easy terrains: per-trial heading and side of the
-tunnel, from play.py's trajectory.npz files, written as heading.csv and heading.png.
+tunnel, from play.py's trajectory.npz files, written as heading.csv and heading.png (or, with
+out=NAME, NAME.csv and NAME.png here).
 
     python play.py checkpoint=<seed run>/model_2039.pt level=easy seed=<k> video=false   # k = 0..5
     python results/gpu_e2e_200m/heading.py "seed 0=<seed 0 checkpoint dir>/play" "seed 1=<...>/play"
@@ -34,6 +35,7 @@ def trial_row(label: str, path: Path, d: np.lib.npyio.NpzFile) -> dict:
 
 def main(argv: list[str]) -> None:
     runs = dict(a.split("=", 1) for a in argv)
+    name = runs.pop("out", "heading")
     rows, paths, trials = [], {}, []
     for label, folder in runs.items():
         for f in sorted(Path(folder).glob("*/trajectory.npz")):
@@ -42,7 +44,7 @@ def main(argv: list[str]) -> None:
             paths.setdefault(label, []).append(d["trunk_pos"])
             trials.append(f)
     wall_y = json.loads((trials[0].parent / "play.json").read_text())["env"]["terrain"]["wall_y"]
-    with open(HERE / "heading.csv", "w", newline="") as f:
+    with open(HERE / f"{name}.csv", "w", newline="") as f:
         w = csv.DictWriter(f, list(rows[0]))
         w.writeheader()
         w.writerows(rows)
@@ -61,7 +63,7 @@ def main(argv: list[str]) -> None:
         ax.set_xlabel("x (m)")
     np.atleast_1d(axes)[0].set_ylabel(f"y (m); walls at ±{wall_y:g} m")
     fig.tight_layout()
-    fig.savefig(HERE / "heading.png", dpi=90)
+    fig.savefig(HERE / f"{name}.png", dpi=90)
 
 
 if __name__ == "__main__":
