@@ -3,7 +3,7 @@ tunnel, from play.py's trajectory.npz files, written as heading.csv and heading.
 out=NAME, NAME.csv and NAME.png here).
 
     python play.py checkpoint=<seed run>/model_2039.pt level=easy seed=<k> video=false   # k = 0..5
-    python results/gpu_e2e_200m/heading.py "seed 0=<seed 0 checkpoint dir>/play" "seed 1=<...>/play"
+    python results/gpu_e2e_200m/heading.py "seed 0=<seed 0 checkpoint dir>/play" "seed 1=<...>/play" [out=NAME]
 """
 
 from __future__ import annotations

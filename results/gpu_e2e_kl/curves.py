@@ -88,13 +88,14 @@ def plot_curves(runs: dict[str, list[dict[str, float]]], keys: tuple[str, ...], 
         import matplotlib.pyplot as plt
     except ImportError:
         return
+    from dexloco.report import series_colors  # no two runs alike past the default cycle's ten colours
+
     fig, axes = plt.subplots(1, len(keys), figsize=(4.3 * len(keys), 3.6))
-    for i, (label, rows) in enumerate(runs.items()):
+    for (label, rows), color in zip(runs.items(), series_colors(len(runs))):
         rows = [r for r in rows if "policy_std" in r]  # the last iteration of a segment logs no block
         x = [r["env_steps"] / 1e6 for r in rows]
-        style = "-" if i < 10 else "--"  # the colour cycle has ten colours: the eleventh run repeats the first's
         for ax, key in zip(axes, keys):
-            ax.plot(x, [r[key] for r in rows], style, label=label, lw=0.8)
+            ax.plot(x, [r[key] for r in rows], color=color, label=label, lw=0.8)
             ax.set_title(key.replace("_", " "))
             ax.set_xlabel("env steps (M)")
             if key in log_keys:
